@@ -78,6 +78,7 @@ class FirmwareProcess:
         self.stale_cycles = 0  # real time: cycles without a new plant sample
         self._feedback_rx_ns = 0
         self.ready_token: object | None = None  # the start-up barrier's liveliness token, held while running
+        self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
 
     def _ground_link(self, args: RigArgs) -> GroundLink | None:
         settings = self.scenario.mavlink
@@ -258,7 +259,7 @@ class FirmwareProcess:
         out.mkdir(parents=True, exist_ok=True)
         stats = self.frames.stats
         (out / f"robot{self.robot}.json").write_text(json.dumps({
-            "robot": self.robot, "mode": self.args.mode, "ticks": self.ticks_done,
+            "robot": self.robot, "mode": self.args.mode, "ticks": self.ticks_done, "cpu_s": self.loop_cpu_s,
             "overruns": self.overruns, "skipped_cycles": self.skipped, "stale_feedback_cycles": self.stale_cycles,
             "wake_lateness_us": self.wake_lateness.summary(),
             "compute_us": self.compute.summary(),
@@ -294,10 +295,14 @@ def main(argv: list[str] | None = None) -> int:
         # Ready once this session sees every robot's link (their subscriptions are in place).
         fw.ready_token = announce_ready(fw.session, fw.robot, fleet=range(fw.scenario.robot_count),
                                         timeout_s=READY_TIMEOUT_S)
-        if args.mode == "lockstep":
-            fw.run_lockstep()
-        else:
-            fw.run_realtime()
+        cpu_start = time.process_time()
+        try:
+            if args.mode == "lockstep":
+                fw.run_lockstep()
+            else:
+                fw.run_realtime()
+        finally:
+            fw.loop_cpu_s = time.process_time() - cpu_start
     finally:
         fw.write_timing()
         fw.close()

@@ -35,6 +35,7 @@ __all__ = [
     "BusConfigError",
     "open_bus",
     "quiet_socketcand_client_logs",
+    "send_batch",
     "vcan_available",
 ]
 
@@ -203,3 +204,30 @@ def vcan_available(channel: str = "vcan0") -> bool:
     except (OSError, AttributeError):
         return False
     return True
+
+
+def send_batch(bus: can.BusABC, messages: list[can.Message]) -> None:
+    """Send ``messages`` in order, as one TCP segment on a socketcand bus.
+
+    python-can's socketcand client writes every frame with its own
+    ``sendall`` and TCP_NODELAY, so frames sent back to back leave as one
+    segment each: one wake-up of the medium and of every receiver per
+    frame. Corking the socket (Linux ``TCP_CORK``) for the batch sends them
+    as one segment, which the medium forwards as one write; the frames and
+    their order are unchanged. Other interfaces (and a client without the
+    socket attribute, should python-can rename it) send frame by frame.
+    """
+    sock = getattr(bus, "_SocketCanDaemonBus__socket", None) if _CORK is not None else None
+    if sock is None or len(messages) < 2:
+        for message in messages:
+            bus.send(message)
+        return
+    sock.setsockopt(socket.IPPROTO_TCP, _CORK, 1)
+    try:
+        for message in messages:
+            bus.send(message)
+    finally:
+        sock.setsockopt(socket.IPPROTO_TCP, _CORK, 0)  # uncorking sends the batch now
+
+
+_CORK: int | None = getattr(socket, "TCP_CORK", None)

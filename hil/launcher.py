@@ -96,6 +96,7 @@ def _start_medium(run_dir: Path, logs: Path) -> tuple[_Child, int]:
     ready = run_dir / "can" / ".medium-port"
     child = _spawn("vcan_medium", ["-m", "hil.vcan_medium", "--host", "127.0.0.1", "--port", "0",
                                    "--ready-file", str(ready), "--stats-file", str(run_dir / "can" / "bus_stats.json"),
+                                   "--timing-file", str(run_dir / "timing" / "medium.json"),
                                    "--log-dir", str(run_dir / "can")], logs)
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
@@ -149,6 +150,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     children: list[_Child] = []
     recorder = None
     mavlink_router: MavlinkRouter | None = None
+    launcher_cpu_s: float | None = None
     start = time.monotonic()
     outcome = RigOutcome(record=None)
     try:
@@ -180,8 +182,11 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             lines: queue.Queue[str] = queue.Queue()
             assert plant.popen.stdout is not None
             threading.Thread(target=_pump_lines, args=(plant.popen.stdout, lines, plant.log), daemon=True).start()
+            cpu_start = time.process_time()
             outcome.failure = _supervise(scenario, plant, firmware, [c for c in children if c.name == "vcan_medium"],
                                          lines, progress, kill_robot_at)
+            # Its routers (Zenoh, MAVLink) and the supervision, while the rig ran.
+            launcher_cpu_s = time.process_time() - cpu_start
             _stop_all([*firmware, plant])
     except KeyboardInterrupt:
         outcome.interrupted = True
@@ -194,6 +199,9 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             outcome.mavlink_router = mavlink_router.stats().as_dict()
             mavlink_router.stop()
     total_wall = time.monotonic() - start
+    if launcher_cpu_s is not None:
+        (out / "timing").mkdir(exist_ok=True)
+        (out / "timing" / "launcher.json").write_text(json.dumps({"cpu_s": launcher_cpu_s}) + "\n")
     truth_path = out / "truth.csv"
     if truth_path.exists():
         columns, truth = read_truth_csv(truth_path)
@@ -268,6 +276,10 @@ def collect_timing(out: Path, scenario: Scenario) -> dict[str, Any]:
         if path.exists():
             robots.append(json.loads(path.read_text()))
     timing["robots"] = robots
+    for name in ("medium", "launcher"):  # CPU time while the rig ran (see tools.bench_rig)
+        path = out / "timing" / f"{name}.json"
+        if path.exists():
+            timing[name] = json.loads(path.read_text())
     stats_file = out / "can" / "bus_stats.json"
     if stats_file.exists():
         stats = json.loads(stats_file.read_text())

@@ -37,11 +37,14 @@ they do not throttle it.
 Run as a process::
 
     python -m hil.vcan_medium --host 127.0.0.1 --port 0 \\
-        [--ready-file PATH] [--stats-file PATH] [--log-dir DIR]
+        [--ready-file PATH] [--stats-file PATH] [--timing-file PATH] [--log-dir DIR]
 
 It prints ``VCAN_MEDIUM_READY port=<port>`` once listening, and on SIGTERM or
 SIGINT stops and writes ``{channel: {frames, bits, load_fraction,
-duration_s}}`` as JSON to ``--stats-file``. Or in-process, see
+duration_s}}`` as JSON to ``--stats-file`` and its own CPU time while serving
+(``{"cpu_s", "wall_s"}``) to ``--timing-file``. The event loop is uvloop's
+where it is installed (about half the CPU per frame of asyncio's own loop,
+``python -m tools.bench_vcan``), asyncio's otherwise. Or in-process, see
 :class:`VcanMedium`.
 
 Bus logs (``--log-dir DIR``, or ``log_dir=``): every frame the medium receives
@@ -266,7 +269,6 @@ class _Client(asyncio.Protocol):
 
     # -- asyncio.Protocol -------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
         self._transport = transport
         sock = transport.get_extra_info("socket")
         if sock is not None:
@@ -814,6 +816,7 @@ def _write_atomic(path: str, text: str) -> None:
 async def _serve_until_signalled(args: argparse.Namespace) -> int:
     medium = VcanMedium(args.host, args.port, bitrate=args.bitrate, log_dir=args.log_dir)
     await medium.start_serving()
+    start_cpu, start_wall = time.process_time(), time.monotonic()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGTERM, signal.SIGINT):
@@ -826,8 +829,20 @@ async def _serve_until_signalled(args: argparse.Namespace) -> int:
     stats = {name: s.to_dict() for name, s in medium.stats().items()}
     if args.stats_file:
         _write_atomic(args.stats_file, json.dumps(stats, indent=2, sort_keys=True) + "\n")
+    if args.timing_file:
+        _write_atomic(args.timing_file, json.dumps({"cpu_s": time.process_time() - start_cpu,
+                                                    "wall_s": time.monotonic() - start_wall}) + "\n")
     log.info("vcan medium stopped: %s", stats)
     return 0
+
+
+def _event_loop_runner() -> Callable[[Any], int]:
+    """uvloop's ``run`` where uvloop is installed (a lighter loop on the hot path), else asyncio's."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run
+    return uvloop.run
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -839,6 +854,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=0, help="TCP port, 0 = a free one (default 0)")
     parser.add_argument("--ready-file", help="write the port here once listening")
     parser.add_argument("--stats-file", help="write per-channel statistics (JSON) here on exit")
+    parser.add_argument("--timing-file", help="write the medium's CPU and wall time while serving (JSON) here on exit")
     parser.add_argument("--log-dir", help="write a candump log of each channel to DIR/CHANNEL.log")
     parser.add_argument(
         "--bitrate", type=int, default=DEFAULT_BITRATE, help="bit rate for the load figures [bit/s]"
@@ -871,7 +887,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=args.log_level, stream=sys.stderr, format="vcan_medium %(levelname)s %(message)s"
     )
     try:
-        return asyncio.run(_serve_until_signalled(args))
+        return _event_loop_runner()(_serve_until_signalled(args))
     except OSError as exc:
         print(f"vcan_medium: cannot listen on {args.host}:{args.port}: {exc}", file=sys.stderr)
         return 1

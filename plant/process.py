@@ -23,7 +23,7 @@ import can
 import numpy as np
 
 from firmware_py.neighbour_link import wait_ready
-from hil.canbus import open_bus, quiet_socketcand_client_logs
+from hil.canbus import open_bus, quiet_socketcand_client_logs, send_batch
 from hil.clock import monotonic_ns, sleep_until_ns
 from hil.fleet import build_plant, driver_config
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
@@ -77,13 +77,14 @@ class PlantRig:
         self.physics_ns = t1 - t0
         counts, currents = sample.encoder_counts.tolist(), sample.currents_a.tolist()
         sync = _msg(*self.codec.encode(Sync(wrap_uint32(tick), wrap_uint32(now_ns // 1000))))
+        status_tick = tick % self.status_every == 0
         for k, bus in enumerate(self.buses):
-            for arb, data in self.drivers[k].feedback_frames(counts[k], currents[k]):
-                bus.send(_msg(arb, data))
-            if tick % self.status_every == 0:
-                for arb, data in self.drivers[k].status_frames(now_ns):
-                    bus.send(_msg(arb, data))
-            bus.send(sync)
+            driver = self.drivers[k]
+            batch = [_msg(arb, data) for arb, data in driver.feedback_frames(counts[k], currents[k])]
+            if status_tick:
+                batch.extend(_msg(arb, data) for arb, data in driver.status_frames(now_ns))
+            batch.append(sync)
+            send_batch(bus, batch)
             self.sent_ns[k] = monotonic_ns()
         self.can_send.add(monotonic_ns() - t1)
 
@@ -120,12 +121,12 @@ class PlantRig:
         self.physics.add(monotonic_ns() - t0 + self.physics_ns)
         self.done = tick + 1
 
-    def write(self, wall_s: float) -> None:
+    def write(self, wall_s: float, cpu_s: float) -> None:
         write_truth_csv(self.args.run_dir / "truth.csv", truth_columns(self.n), self.truth[: self.done])
         timing_dir = self.args.run_dir / "timing"
         timing_dir.mkdir(parents=True, exist_ok=True)
         (timing_dir / "plant.json").write_text(json.dumps({
-            "ticks": self.done, "wall_s": wall_s, "mode": self.args.mode, "late_ticks": self.late_ticks,
+            "ticks": self.done, "wall_s": wall_s, "cpu_s": cpu_s, "mode": self.args.mode, "late_ticks": self.late_ticks,
             "missing_commands": self.missing,
             "watchdog_trips": [d.watchdog_trips for d in self.drivers],
             "rejected_commands": [d.rejected_commands for d in self.drivers],
@@ -143,14 +144,14 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
     rig = PlantRig(args)
     ticks = rig.scenario.ticks
     session = open_client(args.router_port)
-    start_wall = time.monotonic()
+    start_wall, start_cpu = time.monotonic(), time.process_time()
     try:
         try:
             wait_ready(session, list(range(rig.n)), READY_TIMEOUT_S)
         except TimeoutError as exc:
             print(f"plant: {exc}", file=sys.stderr)
             return 3
-        start_wall = time.monotonic()
+        start_wall, start_cpu = time.monotonic(), time.process_time()
         epoch_ns = monotonic_ns()  # real time: t = 0 is now, once every firmware is ready
         last_progress = 0.0
         for tick in (range(ticks) if args.mode == "lockstep" else _realtime_ticks(rig, ticks, epoch_ns)):
@@ -173,7 +174,7 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
     finally:
         session.close()
         rig.close()
-    rig.write(time.monotonic() - start_wall)
+    rig.write(time.monotonic() - start_wall, time.process_time() - start_cpu)
     print(f"PROGRESS {rig.done} {rig.done * rig.period_ns * 1e-9:.3f}", flush=True)
     print("DONE" if rig.done == ticks else "STOPPED", flush=True)
     return 0

@@ -15,6 +15,7 @@ waits for beyond the firmware's own work is CAN transport (plant -> medium
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 from pathlib import Path
 
@@ -25,6 +26,21 @@ from hil.scenario import load_scenario
 
 def _mean(summary: dict | None) -> float:
     return float(summary["mean_us"]) if summary and summary.get("mean_us") is not None else float("nan")
+
+
+def _print_cpu(timing: dict, ticks: int, tick_us: float) -> None:
+    """CPU time per tick of every process while the rig ran: on 2 cores, what bounds the tick."""
+    rows = [("CAN medium", timing.get("medium", {}).get("cpu_s")), ("plant", timing["plant"].get("cpu_s"))]
+    rows += [(f"firmware robot {r['robot']}", r.get("cpu_s")) for r in timing["robots"]]
+    rows.append(("launcher (Zenoh + MAVLink routers)", timing.get("launcher", {}).get("cpu_s")))
+    known = [(label, cpu * 1e6 / ticks) for label, cpu in rows if cpu is not None]
+    if not known:
+        return
+    total = sum(us for _, us in known)
+    print(f"\nCPU time per tick (all threads of each process, while the rig ran): {total:.0f} us in all, "
+          f"{total / tick_us:.2f} cores busy on average ({os.cpu_count()} here)")
+    for label, us in known:
+        print(f"  {label:36s} {us:7.0f} us")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"    {label:32s} {sum(values) / n:7.0f} us mean per robot (max {max(values):.0f})")
         latency = [_mean(s) for s in plant["sync_to_command_us"]]
         print(f"  SYNC sent -> command back, per robot: {', '.join(f'{v:.0f}' for v in latency)} us")
+    _print_cpu(timing, ticks, rig_tick_us)
     buses = timing.get("buses", {})
     if buses:
         loads = [b["load_at_real_time"] for b in buses.values()]
