@@ -78,7 +78,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, cast
 
 from hil.busload import BusLoadMeter
 
@@ -269,6 +269,8 @@ class _Client(asyncio.Protocol):
 
     # -- asyncio.Protocol -------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        # A stream transport: asyncio's, or uvloop's (which is not an asyncio.Transport subclass).
+        transport = cast(asyncio.Transport, transport)
         self._transport = transport
         sock = transport.get_extra_info("socket")
         if sock is not None:
