@@ -61,7 +61,10 @@ class GaussianGridBasis:
         """Basis vector, shape ``(size,)``, non-negative, summing to one."""
         if len(inputs) != len(self._centres):
             raise ValueError(f"expected {len(self._centres)} inputs, got {len(inputs)}")
-        theta = np.asarray(self.memberships(inputs[0], 0))
+        theta = self.memberships(inputs[0], 0)
         for which in range(1, len(self._centres)):
-            theta = np.outer(theta, self.memberships(inputs[which], which)).ravel()
-        return theta
+            # The Kronecker product in plain Python: the same products as np.outer, in
+            # the same (row-major) order, without numpy's per-call cost on 25 numbers.
+            mu = self.memberships(inputs[which], which)
+            theta = [p * q for p in theta for q in mu]
+        return np.array(theta)

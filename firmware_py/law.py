@@ -410,8 +410,8 @@ class DscWheelLevels:
             # integration: no windup through saturation).
             rw, rk = self._rate_w, self._rate_k
             self.weights *= self._leak
-            self.weights += np.outer(basis, (0.0 if sat_r else rw * z3_r, 0.0 if sat_l else rw * z3_l,
-                                             0.0 if sat_r else rk * z4_r, 0.0 if sat_l else rk * z4_l))
+            self.weights += basis[:, None] * np.array((0.0 if sat_r else rw * z3_r, 0.0 if sat_l else rw * z3_l,
+                                                       0.0 if sat_r else rk * z4_r, 0.0 if sat_l else rk * z4_l))
         # DSC filters, exact for a held input; virtual heading (7) by Euler.
         self._abar_r += self._beta_a * (a_r - self._abar_r)
         self._abar_l += self._beta_a * (a_l - self._abar_l)

@@ -23,6 +23,8 @@ import sys
 import time
 from collections import deque
 
+import can
+
 from firmware_py.can_frames import FirmwareFrames
 from firmware_py.firmware import FirmwareCore, WheelFeedbackSample
 from firmware_py.ground_link import GroundLink, gain_parameters
@@ -65,6 +67,8 @@ class FirmwareProcess:
         self.presence = PresenceWatcher(self.session)
         self.history: dict[int, deque[NeighbourState]] = {j: deque(maxlen=HISTORY) for j in self.config.peer_ids}
         self.dead: set[int] = set()
+        self._picked_for: int | None = None  # lockstep: the exchange stamp whose states ``_picked`` holds
+        self._picked: dict[int, NeighbourState] = {}
         self.compute = LatencyStats()
         self.neighbour_wait = LatencyStats()  # lockstep: waiting for and picking the neighbour states
         self.can_send = LatencyStats()
@@ -122,9 +126,15 @@ class FirmwareProcess:
                 print(f"robot {self.robot}: neighbour {j} left (liveliness lost)", file=sys.stderr, flush=True)
 
     def _states_for(self, tick: int) -> dict[int, NeighbourState]:
-        """Lockstep: wait for, then pick, each neighbour's state of the exchange before ``tick``."""
+        """Lockstep: wait for, then pick, each neighbour's state of the exchange before ``tick``.
+
+        The pick only changes when the required exchange does (once per exchange
+        period): between, the same table serves and Zenoh is not touched.
+        """
         period, every = self.config.period_ns, self.scenario.exchange_every
         required = -period if tick == 0 else ((tick - 1) // every) * every * period
+        if required == self._picked_for:
+            return self._picked
         give_up = time.monotonic() + NEIGHBOUR_WAIT_S
         while True:
             self._store(self.link.poll())
@@ -144,6 +154,7 @@ class FirmwareProcess:
             eligible = [s for s in h if s.stamp_ns <= required]
             if eligible:
                 table[j] = eligible[-1]
+        self._picked_for, self._picked = required, table
         return table
 
     def _latest_states(self) -> dict[int, NeighbourState]:
@@ -169,8 +180,6 @@ class FirmwareProcess:
                 self._feedback_rx_ns = monotonic_ns()
 
     def _send(self, right_v: float, left_v: float) -> None:
-        import can
-
         arb, data = self.frames.voltage_frame(right_v, left_v, enable=self.core.armed)
         self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
         if self._feedback_rx_ns:

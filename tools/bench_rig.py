@@ -7,9 +7,13 @@ plant, one firmware per robot) and, in the same invocation, in-process as
 the baseline, then prints ticks per second and real-time factors, and where
 a lockstep tick's wall time goes: the plant's physics and CAN sends, its
 wait for every robot's command, and inside that wait each firmware's
-neighbour-state wait (Zenoh), control step and CAN send. What the plant
-waits for beyond the firmware's own work is CAN transport (plant -> medium
--> firmware -> medium -> plant) and scheduling on the shared cores.
+neighbour-state wait (Zenoh), control step and CAN send (wall times: with
+seven busy processes on two cores they include waiting for a core). Then
+the CPU time per tick of every process, which is what bounds the tick on
+two cores, and, as the baseline measured in the same run, the floor of the
+lockstep CAN path alone (``tools.bench_vcan``: the same medium and stock
+python-can clients carrying the rig's four frames per robot per tick, and
+nothing else).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from pathlib import Path
 from hil.inprocess import run_inprocess
 from hil.launcher import run_rig
 from hil.scenario import load_scenario
+from tools.bench_vcan import lockstep_can_floor
 
 
 def _mean(summary: dict | None) -> float:
@@ -48,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--floor-ticks", type=int, default=3000,
+                        help="ticks of the CAN-path floor measured in the same run (0: skip)")
     args = parser.parse_args(argv)
     scenario = load_scenario().with_overrides(duration_s=args.duration)
     baseline = run_inprocess(scenario, progress=False)
@@ -83,6 +90,12 @@ def main(argv: list[str] | None = None) -> int:
         latency = [_mean(s) for s in plant["sync_to_command_us"]]
         print(f"  SYNC sent -> command back, per robot: {', '.join(f'{v:.0f}' for v in latency)} us")
     _print_cpu(timing, ticks, rig_tick_us)
+    if args.mode == "lockstep" and args.floor_ticks > 0:
+        floor = lockstep_can_floor(args.floor_ticks, scenario.robot_count)
+        print(f"\nfloor, the same lockstep CAN path alone (medium + stock python-can clients, 4 frames per "
+              f"robot per tick; no maths, no physics, no Zenoh, no logs), {args.floor_ticks} ticks: "
+              f"{floor:.0f} ticks/s = {floor * scenario.period_ns * 1e-9:.2f}x real time; the rig runs at "
+              f"{1e6 / rig_tick_us / floor * 100:.0f} % of it")
     buses = timing.get("buses", {})
     if buses:
         loads = [b["load_at_real_time"] for b in buses.values()]

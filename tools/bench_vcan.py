@@ -18,6 +18,7 @@ each with the medium's CPU time per frame (from /proc, Linux only).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing
 import os
 import re
@@ -26,6 +27,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 
 import can
 
@@ -167,6 +169,36 @@ def bench_lockstep(port: int, robots: int, ticks: int, ctx: multiprocessing.cont
     return ticks / elapsed
 
 
+@contextlib.contextmanager
+def running_medium() -> Iterator[tuple[subprocess.Popen[str], int]]:
+    """A ``python -m hil.vcan_medium`` on an ephemeral loopback port, stopped (by its pid) on exit."""
+    medium = subprocess.Popen([sys.executable, "-m", "hil.vcan_medium", "--port", "0"],
+                              stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    try:
+        line = medium.stdout.readline() if medium.stdout else ""
+        match = re.fullmatch(rf"{READY_PREFIX} port=(\d+)\n", line)
+        if not match:
+            raise RuntimeError(f"the medium did not start: {line!r}")
+        yield medium, int(match.group(1))
+    finally:
+        if medium.poll() is None:
+            medium.send_signal(signal.SIGTERM)
+        try:
+            medium.wait(10)
+        except subprocess.TimeoutExpired:
+            medium.kill()
+            medium.wait()
+        if medium.stdout:
+            medium.stdout.close()
+
+
+def lockstep_can_floor(ticks: int, robots: int) -> float:
+    """Ticks per second of the rig's lockstep CAN path alone (see :func:`bench_lockstep`)."""
+    quiet_socketcand_client_logs()
+    with running_medium() as (_medium, port):
+        return bench_lockstep(port, robots, ticks, multiprocessing.get_context("spawn"))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tools.bench_vcan", description=__doc__.split("\n")[0])
     parser.add_argument("--pings", type=int, default=3000, help="latency samples")
@@ -176,14 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     quiet_socketcand_client_logs()
     ctx = multiprocessing.get_context("spawn")
-    medium = subprocess.Popen([sys.executable, "-m", "hil.vcan_medium", "--port", "0"],
-                              stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
-    try:
-        line = medium.stdout.readline() if medium.stdout else ""
-        match = re.fullmatch(rf"{READY_PREFIX} port=(\d+)\n", line)
-        if not match:
-            raise RuntimeError(f"the medium did not start: {line!r}")
-        port = int(match.group(1))
+    with running_medium() as (medium, port):
         print(f"vcan medium pid {medium.pid} on 127.0.0.1:{port}; python-can {can.__version__}, "
               f"{os.cpu_count()} CPUs")
 
@@ -206,16 +231,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lockstep CAN path, {args.robots} robots x {args.ticks} ticks, 4 frames/robot/tick: "
               f"{ticks_s:,.0f} ticks/s = {ticks_s / 500:.2f}x real time at 500 Hz "
               f"({ticks_s * args.robots * 4:,.0f} frames/s); " + _cpu_per_frame(cpu2, cpu3, frames))
-    finally:
-        if medium.poll() is None:
-            medium.send_signal(signal.SIGTERM)
-        try:
-            medium.wait(10)
-        except subprocess.TimeoutExpired:
-            medium.kill()
-            medium.wait()
-        if medium.stdout:
-            medium.stdout.close()
     return 0
 
 
