@@ -27,6 +27,8 @@ from hil.scenario import Scenario, load_scenario
 from plant.driver import DriverPair
 from plant.simulator import PlantSimulator
 
+TARGET_FACTOR = 10.0  # issue 2's in-process target
+
 _SECTIONS: dict[str, list[tuple[type, str]]] = {
     "plant": [(PlantSimulator, "sense"), (PlantSimulator, "step"), (PlantSimulator, "truth_row")],
     "can frames": [(DriverPair, "feedback_frames"), (DriverPair, "receive"), (DriverPair, "output"),
@@ -115,6 +117,10 @@ def main(argv: list[str] | None = None) -> int:
         accounted += per_tick
         print(f"  {section:12s} {per_tick:7.1f} us/tick")
     print(f"  {'other':12s} {record.wall_s / ticks * 1e6 - accounted:7.1f} us/tick (loop, exchange)")
+    budget_us = scenario.period_ns * 1e-3 / TARGET_FACTOR
+    control_us = totals["control"] / ticks / 1e3
+    print(f"  a {TARGET_FACTOR:.0f}x real-time factor leaves {budget_us:.0f} us per tick for all of it; the control "
+          f"section alone ({scenario.robot_count} firmware steps) is {control_us / budget_us * 100:.0f} % of that")
 
     record = run_inprocess(scenario, progress=False)
     rtf = scenario.duration_s / record.wall_s
