@@ -95,7 +95,9 @@ class FirmwareCore:
 
     The controller is built on the first ``step``, when the neighbour
     states of the start are known (the pair weights (6) depend on the
-    distances at ``t = 0``).
+    distances at ``t = 0``). From then on ``partner_ids`` names the robots
+    whose states it always needs (its parent and the pairs that started
+    connected); any other robot matters only when it comes near.
     """
 
     def __init__(self, config: FirmwareConfig) -> None:
@@ -107,7 +109,8 @@ class FirmwareCore:
         self._tick = 0
         self._frame = self._initial_frame()
         self._parent_lost = False
-        self.lost_neighbours: tuple[int, ...] = ()
+        self.lost_neighbours: tuple[int, ...] = ()  # partners without a fresh state
+        self.partner_ids: frozenset[int] = frozenset()
         self.non_finite_outputs = 0
         self.armed = True
         self.hold = False
@@ -200,13 +203,15 @@ class FirmwareCore:
             if cfg.controller is ControllerKind.DESAI_LPSI:
                 return PointTrackingLeader(cfg.geometry, cfg.motor, cfg.gains, cfg.pi_gains)
             return DscLeader(cfg.geometry, cfg.motor, _gains_for(cfg))
-        if cfg.controller is ControllerKind.DESAI_LPSI:
-            return DesaiFollower(cfg.geometry, cfg.motor, cfg.gains, cfg.pi_gains, cfg.target)
         points = {j: PointState(s.hx_m, s.hy_m, s.hvx_m_s, s.hvy_m_s) for j, s in neighbours.items()}
         pairs = classify_pairs(self._own.point, points, cfg.target.parent_id, cfg.bounds)
         for j in cfg.peer_ids:  # unseen at the start: treat as out of range (collision term)
             if j not in pairs and j != cfg.target.parent_id:
                 pairs[j] = EdgeKind.COLLISION
+        self.partner_ids = frozenset(
+            [cfg.target.parent_id, *(j for j, kind in pairs.items() if kind is EdgeKind.CONNECTIVITY)])
+        if cfg.controller is ControllerKind.DESAI_LPSI:
+            return DesaiFollower(cfg.geometry, cfg.motor, cfg.gains, cfg.pi_gains, cfg.target)
         return DscFollower(cfg.geometry, cfg.motor, _gains_for(cfg), cfg.bounds, cfg.target, pairs)
 
     def step(self, tick: int, t_s: float, feedback: WheelFeedbackSample,
@@ -230,12 +235,12 @@ class FirmwareCore:
         self._last_t_s = t_s
         oldest_ns = int((t_s - cfg.neighbour_timeout_s) * 1e9)
         fresh = {j: s for j, s in neighbours.items() if s.stamp_ns >= oldest_ns and j != cfg.robot_id}
-        if len(fresh) != len(cfg.peer_ids):
-            self.lost_neighbours = tuple(j for j in cfg.peer_ids if j not in fresh)
-        elif self.lost_neighbours:
-            self.lost_neighbours = ()
         if self._controller is None:
             self._controller = self._build_controller(fresh)
+        if not self.partner_ids <= fresh.keys():
+            self.lost_neighbours = tuple(sorted(self.partner_ids - fresh.keys()))
+        elif self.lost_neighbours:
+            self.lost_neighbours = ()
         self._frame = self._formation_frame(fresh, t_s)
         self._parent_lost = cfg.target is not None and cfg.target.parent_id not in fresh
         self._parent_state = fresh.get(cfg.target.parent_id) if cfg.target is not None else None

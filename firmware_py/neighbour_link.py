@@ -4,33 +4,35 @@ This is a process-layer module (it does I/O); the pure modules of
 ``firmware_py`` never import it. Keys and the payload schema come from
 :mod:`protocols.neighbour`; nothing here spells a key expression.
 
-Threading. Zenoh delivers into bounded channels; the owner's thread reads
-them (``try_recv``/``recv``). No Zenoh callback does any work: the only
-Python callbacks used (presence, start-up) hand a sample to a
-``queue.SimpleQueue`` and return, which neither blocks nor calls Zenoh (the
-zenoh docs warn of deadlocks otherwise). A :class:`NeighbourLink` belongs
-to one thread.
+Threading. No Zenoh callback does any work: every Python callback used
+(states, presence, start-up) hands its sample to a ``queue.SimpleQueue``
+and returns, which neither blocks nor calls Zenoh (the zenoh docs warn of
+deadlocks otherwise); the owner's thread reads the queue. A
+:class:`NeighbourLink` belongs to one thread. One queue serves every
+subscription of a link, so :meth:`NeighbourLink.wait` is a plain bounded
+``get``. (Measured on the 2-core machine with a codec-free prototype
+exchanging a state every tick: a callback into a ``SimpleQueue`` ran 1,030
+ticks/s against 1,440 for a blocking channel ``recv()``; at the rig's
+exchange rate, one tick in ten, the difference is lost in the noise, and
+the queue is what lets one wait cover many subscriptions.)
 
-Bounded waits. zenoh-python 1.10 offers no ``recv`` with a timeout. The
-state channel is the lockstep hot path, so :meth:`NeighbourLink.wait`
-blocks in the channel's own ``recv()`` (GIL released) and a small timer
-thread, only if the deadline passes first, wakes it with an empty sample
-put on the robot's own state key with ``Locality.SESSION_LOCAL`` (it never
-leaves the session; own-key samples are skipped). The timer thread wakes
-about once per timeout, not per wait. Measured on the 2-core machine with
-a codec-free prototype (five processes exchanging a state every tick
-through one router): blocking ``recv()`` 1,440 ticks/s; a reader thread
-feeding a queue 1,200; a callback into a ``queue.SimpleQueue`` 1,030;
-polling ``try_recv`` with sleeps 950. With the codec and the link as
-here, ``python -m tools.bench_zenoh`` gives 850-1,000 ticks/s against
-1,300-1,500 in its raw mode (the spread is other load on the shared
-machine), CPU-bound at 325-390 against 200-235 us per robot and tick; the
-strict ``pack_state``/``unpack_state`` (about 8 us each) and one object
-per state are part of that difference.
+Spatial subscriptions (scale). A link publishes each state on the key of
+the grid cell of its point ``h`` (cells of ``cell_size_m``, the
+scenario's ``L_max``). It starts subscribed to the whole fleet (the
+start-up states, which the law needs to classify its pairs); then
+:meth:`NeighbourLink.watch_area` narrows it to the cells around its own
+and to its fixed partners: Zenoh delivers only those states, so the
+receive cost grows with neighbours, not with the fleet. Changing the
+subscriptions declares the new ones before undeclaring the old ones (one
+session's declarations reach the router in order), so a cell watched
+before and after never misses a state; a robot that crosses into another
+cell publishes that state on both cells' keys, so whoever watched the old
+cell sees it leave. Overlapping subscriptions and those double puts
+deliver a state twice: a payload equal to the last one accepted from its
+robot is dropped (``stats.overlap_duplicates``).
 
-Back-pressure. The FIFO is bounded: a link nobody drains fills up, and
-then Zenoh's receive path of the *whole session* blocks (with BLOCK
-publishers, the fleet with it). Drain it every tick (``poll`` or ``wait``).
+Back-pressure. The queue is unbounded: drain it (``poll`` or ``wait``) at
+least once per exchange, or states pile up in memory.
 
 Start-up barrier (lockstep). The plant may send SYNC(0) only once every
 publisher reaches every subscriber. Seeing a firmware's token from the
@@ -55,7 +57,6 @@ from __future__ import annotations
 
 import math
 import queue
-import threading
 import time
 from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass
@@ -64,21 +65,25 @@ from types import TracebackType
 import zenoh
 
 from protocols.neighbour import (
+    Cell,
     NeighbourProtocolError,
     NeighbourState,
+    cell_of,
+    cell_states_key,
     liveliness_key,
     liveliness_key_all,
     pack_state,
     ready_key,
     ready_key_all,
     robot_id_from_key,
+    robot_states_key,
     state_key,
     state_key_all,
     unpack_state,
 )
 
 __all__ = [
-    "STATE_CHANNEL_CAPACITY",
+    "DEFAULT_CELL_SIZE_M",
     "LinkStats",
     "NeighbourLink",
     "PresenceWatcher",
@@ -86,11 +91,10 @@ __all__ = [
     "wait_ready",
 ]
 
-STATE_CHANNEL_CAPACITY = 4096
-"""States buffered per link before Zenoh's receive side blocks (and, with
-BLOCK congestion control, the publishers with it): never a loss."""
+DEFAULT_CELL_SIZE_M = 2.0
+"""Cell side of the state keys when none is given (the default scenario's ``L_max``)."""
 
-_WAKE_PAYLOAD = b""
+_KEY_CACHE_SIZE = 4096  # state keys whose robot id is remembered (cells x robots seen)
 
 
 @dataclass
@@ -108,14 +112,18 @@ class LinkStats:
     published : int
         States this link published.
     duplicate_id : int
-        States from another session on this robot's own key: two firmwares
+        States from another session with this robot's own id: two firmwares
         configured with one robot id. Dropped.
+    overlap_duplicates : int
+        A state received a second time (two subscriptions matching it, or
+        the double put of a cell crossing). Dropped.
     """
 
     received: int = 0
     bad_payloads: int = 0
     published: int = 0
     duplicate_id: int = 0
+    overlap_duplicates: int = 0
 
 
 def _check_timeout(timeout_s: float) -> float:
@@ -125,67 +133,13 @@ def _check_timeout(timeout_s: float) -> float:
     return float(timeout_s)
 
 
-class _WakeTimer:
-    """Wakes a thread blocked in ``recv()`` once a deadline passes, by calling ``wake()``.
-
-    ``arm``/``disarm`` cost a lock and no thread switch in the usual case
-    (each deadline later than the last): the timer thread wakes about once
-    per timeout, not once per wait.
-    """
-
-    def __init__(self, wake: Callable[[], None]) -> None:
-        self._wake = wake
-        self._cond = threading.Condition()
-        self._deadline = math.inf  # monotonic [s] of the armed wait; inf when disarmed
-        self._target = math.inf  # what the timer thread sleeps until
-        self._last_timeout_s = math.inf
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, name="neighbour-link-wake", daemon=True)
-        self._thread.start()
-
-    def arm(self, deadline_s: float, timeout_s: float) -> None:
-        with self._cond:
-            self._deadline, self._last_timeout_s = deadline_s, timeout_s
-            if deadline_s < self._target:
-                self._cond.notify()
-
-    def disarm(self) -> None:
-        with self._cond:
-            self._deadline = math.inf
-
-    def close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
-        self._thread.join()
-
-    def _run(self) -> None:
-        with self._cond:
-            while not self._closed:
-                now = time.monotonic()
-                if self._deadline <= now:
-                    self._deadline = math.inf
-                    self._cond.release()
-                    try:
-                        self._wake()
-                    except zenoh.ZError:
-                        pass  # session closed under us: the owner's recv() fails on its own
-                    finally:
-                        self._cond.acquire()
-                    continue
-                # disarmed: doze one timeout, so that the next arm (a later deadline) needs no notify
-                self._target = self._deadline if math.isfinite(self._deadline) else now + self._last_timeout_s
-                self._cond.wait(None if math.isinf(self._target) else self._target - now)
-
-
 class NeighbourLink:
     """One robot's neighbour-state link over a caller-owned Zenoh session.
 
-    Declares, in this order: a publisher on ``state_key(robot_id)``
-    (express, reliable, remote destinations only: its own states never loop
-    back), a subscriber on ``state_key_all()`` into a FIFO channel of
-    :data:`STATE_CHANNEL_CAPACITY` states, and a liveliness token on
-    ``liveliness_key(robot_id)``. Drain it every tick (back-pressure, above).
+    Declares a fleet-wide state subscriber (until :meth:`watch_area`) and
+    then a liveliness token on ``liveliness_key(robot_id)``, in this order
+    (see the start-up barrier above). States go out on the key of their
+    cell (express, reliable, remote destinations only: they never loop back).
 
     Parameters
     ----------
@@ -197,37 +151,44 @@ class NeighbourLink:
         Lockstep (``True``): congestion control BLOCK, a publish waits
         rather than drop a state (a dropped state deadlocks the fleet).
         Real time (``False``): DROP, a publish never stalls the loop.
+    cell_size_m : float
+        Side of the grid cells of the state keys [m]; the rig uses ``L_max``.
 
     Raises
     ------
     protocols.neighbour.KeyExpressionError
         If ``robot_id`` is not in [0, 255].
+    ValueError
+        If ``cell_size_m`` is not positive.
     zenoh.ZError
         If the session is closed.
     """
 
-    def __init__(self, session: zenoh.Session, robot_id: int, *, reliable: bool) -> None:
-        self._own_key = state_key(robot_id)  # validates robot_id
+    def __init__(self, session: zenoh.Session, robot_id: int, *, reliable: bool,
+                 cell_size_m: float = DEFAULT_CELL_SIZE_M) -> None:
+        liveliness = liveliness_key(robot_id)  # validates robot_id
+        cell_of(0.0, 0.0, cell_size_m)  # validates the size
         self.robot_id = robot_id
         self.reliable = bool(reliable)
+        self.cell_size_m = float(cell_size_m)
         self.stats = LinkStats()
+        self.cell: Cell | None = None  # the cell of the last state published
         self._session = session
+        self._congestion = zenoh.CongestionControl.BLOCK if self.reliable else zenoh.CongestionControl.DROP
+        self._publishers: dict[Cell, zenoh.Publisher] = {}
+        self._inbox: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
+        self._last_payload: dict[int, bytes] = {}
         self._key_ids: dict[str, int] = {}
-        self._timer: _WakeTimer | None = None
         self._ready_token: zenoh.LivelinessToken | None = None
         self._closed = False
-        congestion = zenoh.CongestionControl.BLOCK if self.reliable else zenoh.CongestionControl.DROP
-        self._publisher = session.declare_publisher(
-            self._own_key, congestion_control=congestion, express=True,
-            reliability=zenoh.Reliability.RELIABLE, allowed_destination=zenoh.Locality.REMOTE)
-        self._subscriber = session.declare_subscriber(
-            state_key_all(), zenoh.handlers.FifoChannel(STATE_CHANNEL_CAPACITY))
-        self._token = session.liveliness().declare_token(liveliness_key(robot_id))
+        # Subscriptions by what they select: "all", ("cell", cell) or ("robot", id).
+        self._subscribers: dict[object, zenoh.Subscriber] = {"all": self._subscribe(state_key_all())}
+        self._token = session.liveliness().declare_token(liveliness)
 
     # ------------------------------------------------------------------ I/O
 
     def publish(self, state: NeighbourState) -> None:
-        """Publish this robot's state.
+        """Publish this robot's state on its cell's key (and on the previous cell's, on a crossing).
 
         Raises
         ------
@@ -241,8 +202,41 @@ class NeighbourLink:
         self._check_open()
         if state.robot_id != self.robot_id:
             raise ValueError(f"link of robot {self.robot_id} cannot publish a state of robot {state.robot_id}")
-        self._publisher.put(pack_state(state))
+        payload = pack_state(state)
+        cell = cell_of(state.hx_m, state.hy_m, self.cell_size_m)
+        if self.cell is not None and cell != self.cell:
+            self._publisher(self.cell).put(payload)  # the watchers of the old cell see it leave
+            stale = [c for c in self._publishers if c not in (cell, self.cell)]
+            for old in stale:
+                self._publishers.pop(old).undeclare()
+        self._publisher(cell).put(payload)
+        self.cell = cell
         self.stats.published += 1
+
+    def watch_area(self, cells: Iterable[Cell], partners: Iterable[int]) -> None:
+        """Receive only the states of robots in ``cells`` and of ``partners`` (wherever they are).
+
+        The first call ends the fleet-wide subscription. New subscriptions
+        are declared before the ones no longer wanted are undeclared.
+
+        Raises
+        ------
+        RuntimeError
+            If the link is closed.
+        """
+        self._check_open()
+        wanted: dict[object, str] = {("cell", c): cell_states_key(c) for c in cells}
+        wanted.update({("robot", j): robot_states_key(j) for j in partners if j != self.robot_id})
+        for selector, key in wanted.items():
+            if selector not in self._subscribers:
+                self._subscribers[selector] = self._subscribe(key)
+        for selector in [sel for sel in self._subscribers if sel not in wanted]:
+            self._subscribers.pop(selector).undeclare()
+
+    @property
+    def watching_all(self) -> bool:
+        """Whether the link still receives the whole fleet (no :meth:`watch_area` yet)."""
+        return "all" in self._subscribers
 
     def poll(self) -> list[NeighbourState]:
         """Every neighbour state received so far, in arrival order, without blocking.
@@ -253,9 +247,12 @@ class NeighbourLink:
         """
         self._check_open()
         states: list[NeighbourState] = []
-        try_recv = self._subscriber.try_recv
-        while (sample := try_recv()) is not None:
-            self._take(sample, states)
+        get = self._inbox.get_nowait
+        try:
+            while True:
+                self._take(get(), states)
+        except queue.Empty:
+            pass
         return states
 
     def wait(self, timeout_s: float) -> list[NeighbourState]:
@@ -270,22 +267,17 @@ class NeighbourLink:
             If ``timeout_s`` is negative or not finite.
         RuntimeError
             If the link is closed.
-        zenoh.ZError
-            If the session is closed while waiting.
         """
-        timeout_s = _check_timeout(timeout_s)
+        deadline_s = time.monotonic() + _check_timeout(timeout_s)
         states = self.poll()
-        if states or timeout_s == 0:
-            return states
-        deadline_s = time.monotonic() + timeout_s
-        if self._timer is None:
-            self._timer = _WakeTimer(self._wake)
-        self._timer.arm(deadline_s, timeout_s)
-        try:
-            while not states and time.monotonic() < deadline_s:
-                self._take(self._subscriber.recv(), states)
-        finally:
-            self._timer.disarm()
+        while not states:
+            remaining = deadline_s - time.monotonic()
+            if remaining <= 0:
+                break
+            try:
+                self._take(self._inbox.get(timeout=remaining), states)
+            except queue.Empty:
+                break
         states.extend(self.poll())
         return states
 
@@ -300,38 +292,53 @@ class NeighbourLink:
         if self._closed:
             raise RuntimeError(f"the neighbour link of robot {self.robot_id} is closed")
 
-    def _wake(self) -> None:
-        self._session.put(self._own_key, _WAKE_PAYLOAD, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+    def _subscribe(self, key: str) -> zenoh.Subscriber:
+        # hand-off only: SimpleQueue.put neither blocks nor calls Zenoh
+        return self._session.declare_subscriber(key, (self._inbox.put, self._inbox))
+
+    def _publisher(self, cell: Cell) -> zenoh.Publisher:
+        publisher = self._publishers.get(cell)
+        if publisher is None:
+            publisher = self._publishers[cell] = self._session.declare_publisher(
+                state_key(self.robot_id, cell), congestion_control=self._congestion, express=True,
+                reliability=zenoh.Reliability.RELIABLE, allowed_destination=zenoh.Locality.REMOTE)
+        return publisher
 
     def _take(self, sample: zenoh.Sample, out: list[NeighbourState]) -> None:
         key = str(sample.key_expr)
-        if key == self._own_key:  # our own wake-ups (empty), or a second robot with our id
-            if sample.payload.to_bytes() != _WAKE_PAYLOAD:
-                self.stats.duplicate_id += 1
-            return
         try:
             robot_id = self._key_ids.get(key)
             if robot_id is None:
-                robot_id = self._key_ids[key] = robot_id_from_key(key)
+                robot_id = robot_id_from_key(key)
+                if len(self._key_ids) < _KEY_CACHE_SIZE:
+                    self._key_ids[key] = robot_id
             if sample.kind != zenoh.SampleKind.PUT:
                 raise NeighbourProtocolError(f"{sample.kind} on {key}")
-            state = unpack_state(sample.payload.to_bytes(), expected_robot_id=robot_id)
+            payload = sample.payload.to_bytes()
+            if robot_id == self.robot_id:  # a second robot with our id
+                self.stats.duplicate_id += 1
+                return
+            if payload == self._last_payload.get(robot_id):
+                self.stats.overlap_duplicates += 1  # the same state through a second route
+                return
+            state = unpack_state(payload, expected_robot_id=robot_id)
         except NeighbourProtocolError:
             self.stats.bad_payloads += 1
             return
+        self._last_payload[robot_id] = payload
         self.stats.received += 1
         out.append(state)
 
     # ------------------------------------------------------------- lifetime
 
     def close(self) -> None:
-        """Undeclare the token(s), the subscriber and the publisher (idempotent); the session stays open."""
+        """Undeclare the token(s), the subscribers and the publishers (idempotent); the session stays open."""
         if self._closed:
             return
         self._closed = True
-        if self._timer is not None:
-            self._timer.close()
-        for entity in (self._ready_token, self._token, self._subscriber, self._publisher):
+        entities: list[zenoh.LivelinessToken | zenoh.Subscriber | zenoh.Publisher | None] = [
+            self._ready_token, self._token, *self._subscribers.values(), *self._publishers.values()]
+        for entity in entities:
             if entity is not None:
                 entity.undeclare()  # a no-op once the session is closed
 

@@ -39,13 +39,14 @@ from hil.scenario import GAIN_KEYS, load_scenario
 from hil.timing import LatencyStats
 from hil.zenoh_setup import open_client
 from protocols.can_codec import RobotCanCodec, Sync, WheelFeedback
-from protocols.neighbour import NeighbourState
+from protocols.neighbour import NeighbourState, cell_of, cells_around
 
 NEIGHBOUR_WAIT_S = 5.0  # lockstep: a neighbour silent this long (wall) is given up as dead
 IDLE_EXIT_S = 10.0  # no frame at all for this long: the plant is gone, stop
 READY_TIMEOUT_S = 60.0
 MAVLINK_SERVICE_HZ = 100.0  # how often the ground link is serviced (simulated time)
 HISTORY = 4  # states kept per neighbour (lockstep picks the one of the required exchange)
+WATCH_RADIUS_CELLS = 2  # the 5x5 cells of L_max around this robot's are watched (see _watch_around)
 
 
 class FirmwareProcess:
@@ -63,9 +64,11 @@ class FirmwareProcess:
         quiet_socketcand_client_logs()
         self.bus = open_bus(args.bus_config(self.robot))
         self.session = open_client(args.router_port)
-        self.link = NeighbourLink(self.session, self.robot, reliable=args.mode == "lockstep")
+        self.link = NeighbourLink(self.session, self.robot, reliable=args.mode == "lockstep",
+                                  cell_size_m=self.scenario.bounds.l_max_m)
         self.presence = PresenceWatcher(self.session)
-        self.history: dict[int, deque[NeighbourState]] = {j: deque(maxlen=HISTORY) for j in self.config.peer_ids}
+        self.peers = frozenset(self.config.peer_ids)
+        self.history: dict[int, deque[NeighbourState]] = {}  # the robots heard (and still watched)
         self.dead: set[int] = set()
         self._picked_for: int | None = None  # lockstep: the exchange stamp whose states ``_picked`` holds
         self._picked: dict[int, NeighbourState] = {}
@@ -115,13 +118,56 @@ class FirmwareProcess:
     # ----- ports -----
     def _store(self, states: list[NeighbourState]) -> None:
         for s in states:
-            if s.robot_id in self.history:
-                self.history[s.robot_id].append(s)
+            if s.robot_id in self.peers:
+                history = self.history.get(s.robot_id)
+                if history is None:
+                    history = self.history[s.robot_id] = deque(maxlen=HISTORY)
+                history.append(s)
+
+    def _publish(self, state: NeighbourState) -> None:
+        """Publish; then watch the cells around this robot's and its partners (see ``_watched``)."""
+        cell_before = self.link.cell
+        self.link.publish(state)
+        if self.core.controller is not None and (self.link.watching_all or self.link.cell != cell_before):
+            self._watch_around()
+
+    def _watch_around(self) -> None:
+        """Spatial subscriptions (scale): receive the states of the 5x5 cells around this
+        robot's (cells of ``L_max``) and of its partners; forget robots no longer watched.
+
+        Lockstep waits only for partners and for robots last seen in the 3x3 cells around
+        (everything within ``L_max``); the two-cell margin of the watched area means such a
+        robot stays watched while either of the two moves a cell, and a robot that crosses
+        into another cell publishes on both cells, so it is never waited for in vain.
+        A robot that enters the 3x3 area from outside is more than ``L_max`` away, where
+        its state changes nothing in the law (no row), so when it is first taken into
+        account does not change the result.
+        """
+        assert self.link.cell is not None
+        partners = self.core.partner_ids
+        self.link.watch_area(cells_around(self.link.cell, WATCH_RADIUS_CELLS), partners)
+        watched = set(cells_around(self.link.cell, WATCH_RADIUS_CELLS))
+        size = self.link.cell_size_m
+        for j in [j for j, h in self.history.items()
+                  if j not in partners and cell_of(h[-1].hx_m, h[-1].hy_m, size) not in watched]:
+            del self.history[j]
+
+    def _awaited(self) -> list[int]:
+        """Lockstep: the robots whose state of the required exchange this tick must hold."""
+        if self.link.watching_all:  # tick 0: every robot's start state (the law classifies its pairs on them)
+            return [j for j in self.peers if j not in self.dead]
+        assert self.link.cell is not None
+        near = set(cells_around(self.link.cell, 1))
+        size = self.link.cell_size_m
+        partners = self.core.partner_ids
+        return [j for j, h in self.history.items() if j not in self.dead
+                and (j in partners or cell_of(h[-1].hx_m, h[-1].hy_m, size) in near)] + \
+            [j for j in partners if j not in self.history and j not in self.dead]
 
     def _note_departures(self) -> None:
         _appeared, gone = self.presence.poll()
         for j in gone:
-            if j in self.history and j not in self.dead:
+            if j in self.peers and j not in self.dead:
                 self.dead.add(j)
                 print(f"robot {self.robot}: neighbour {j} left (liveliness lost)", file=sys.stderr, flush=True)
 
@@ -139,8 +185,8 @@ class FirmwareProcess:
         while True:
             self._store(self.link.poll())
             self._note_departures()
-            missing = [j for j, h in self.history.items()
-                       if j not in self.dead and not any(s.stamp_ns >= required for s in h)]
+            missing = [j for j in self._awaited()
+                       if j not in self.history or not any(s.stamp_ns >= required for s in self.history[j])]
             if not missing:
                 break
             if time.monotonic() > give_up:
@@ -202,7 +248,7 @@ class FirmwareProcess:
             if sync.tick != tick & 0xFFFF_FFFF:
                 print(f"robot {self.robot}: SYNC({sync.tick}) while expecting {tick}", file=sys.stderr)
             if tick == 0:
-                self.link.publish(self.core.initial_state())
+                self._publish(self.core.initial_state())
             t0 = monotonic_ns()
             neighbours = self._states_for(tick)
             feedback = self.frames.feedback() or WheelFeedbackSample(0, 0, 0.0, 0.0)
@@ -214,14 +260,14 @@ class FirmwareProcess:
             self.compute.add(t2 - t1)
             self.can_send.add(monotonic_ns() - t2)
             if tick % every == 0:
-                self.link.publish(self.core.published_state())
+                self._publish(self.core.published_state())
             self._service_ground(tick * self.config.period_s)
             expected += 1
             self.ticks_done = expected
 
     def run_realtime(self) -> None:
         ticks, every, period = self.scenario.ticks, self.scenario.exchange_every, self.config.period_ns
-        self.link.publish(self.core.initial_state())
+        self._publish(self.core.initial_state())
         while not StopRequest.requested:  # the plant's SYNC(0) starts the clock
             sync = self._take_frames(timeout_s=0.5)
             if sync is not None and sync.tick == 0:
@@ -257,7 +303,7 @@ class FirmwareProcess:
             self.compute.add(monotonic_ns() - start)
             self._send(out.right_v, out.left_v)
             if tick // every != last_tick // every or last_tick < 0:
-                self.link.publish(self.core.published_state())
+                self._publish(self.core.published_state())
             self._service_ground(tick * period * 1e-9)
             last_tick = tick
             self.ticks_done = tick + 1
@@ -277,6 +323,8 @@ class FirmwareProcess:
             "feedback_to_voltage_us": self.feedback_to_voltage.summary(),
             "bad_frames": stats.bad_frames, "out_of_sequence_frames": stats.out_of_sequence,
             "bad_payloads": self.link.stats.bad_payloads,
+            "neighbour_link": dataclasses.asdict(self.link.stats),
+            "robots_watched_at_end": sorted(self.history),
             "non_finite_outputs": self.core.non_finite_outputs,
             "neighbours_given_up": sorted(self.dead),
             "mavlink_us": self.mavlink_time.summary(),

@@ -1,10 +1,15 @@
 """Zenoh key expressions and the binary neighbour-state schema (version 1).
 
 Every firmware publishes its own :class:`NeighbourState` on
-:func:`state_key` and reads the others' on :func:`state_key_all`; presence
-is a liveliness token on :func:`liveliness_key`; the lockstep start-up
-barrier uses :func:`ready_key`; the plant's ground truth (for the recorder
-only) goes on :func:`truth_key`. No process spells a key expression itself.
+:func:`state_key`, which carries the grid cell of the robot's point ``h``
+(:func:`cell_of`, cells of ``L_max``), so that a firmware can subscribe to
+the cells around its own (:func:`cell_states_key`, :func:`cells_around`)
+and to its fixed partners wherever they are (:func:`robot_states_key`)
+rather than to the fleet (:func:`state_key_all`): Zenoh then delivers
+neighbours' states only. Presence is a liveliness token on
+:func:`liveliness_key`; the lockstep start-up barrier uses
+:func:`ready_key`; the plant's ground truth (for the recorder only) goes
+on :func:`truth_key`. No process spells a key expression itself.
 
 Payload layout (little-endian, :data:`PAYLOAD_SIZE` = 96 bytes, no padding)::
 
@@ -43,17 +48,22 @@ __all__ = [
     "MAX_ROBOT_ID",
     "PAYLOAD_SIZE",
     "SCHEMA_VERSION",
+    "Cell",
     "KeyExpressionError",
     "NeighbourProtocolError",
     "NeighbourState",
     "NeighbourStatus",
     "PayloadError",
+    "cell_of",
+    "cell_states_key",
+    "cells_around",
     "liveliness_key",
     "liveliness_key_all",
     "pack_state",
     "ready_key",
     "ready_key_all",
     "robot_id_from_key",
+    "robot_states_key",
     "state_key",
     "state_key_all",
     "truth_key",
@@ -70,7 +80,6 @@ MAX_ROBOT_ID = 255
 """Robot ids are 0 (the leader) .. 255: one byte on the wire."""
 
 _ROBOT = f"{KEY_PREFIX}/robot"
-_SUFFIXES = ("state", "alive", "ready")
 
 
 class NeighbourProtocolError(ValueError):
@@ -97,22 +106,80 @@ def _robot_segment(robot_id: int) -> str:
     return f"{_ROBOT}/{robot_id}"
 
 
-def state_key(robot_id: int) -> str:
-    """Key a robot publishes its state on.
+Cell = tuple[int, int]
+"""A grid cell ``(cx, cy)``: the square ``[cx s, (cx + 1) s) x [cy s, (cy + 1) s)`` for cell size ``s``."""
 
-    >>> state_key(3)
-    'formation/v1/robot/3/state'
+_CELL = f"{KEY_PREFIX}/cell"
+
+
+def cell_of(x_m: float, y_m: float, cell_size_m: float) -> Cell:
+    """The grid cell holding the point ``(x_m, y_m)`` [m].
+
+    With ``cell_size_m >= L_max``, every point within ``L_max`` of a point of
+    cell ``c`` lies in ``cells_around(c, 1)``.
+
+    >>> cell_of(2.5, -0.1, 2.0)
+    (1, -1)
     """
-    return f"{_robot_segment(robot_id)}/state"
+    if not cell_size_m > 0:
+        raise ValueError(f"cell_size_m must be > 0 m, got {cell_size_m}")
+    return math.floor(x_m / cell_size_m), math.floor(y_m / cell_size_m)
+
+
+def cells_around(cell: Cell, radius: int) -> list[Cell]:
+    """The ``(2 radius + 1)^2`` cells within ``radius`` cells of ``cell`` (Chebyshev), row by row.
+
+    >>> cells_around((0, 0), 1)[:4]
+    [(-1, -1), (-1, 0), (-1, 1), (0, -1)]
+    """
+    cx, cy = cell
+    return [(cx + dx, cy + dy) for dx in range(-radius, radius + 1) for dy in range(-radius, radius + 1)]
+
+
+def _cell_segment(cell: Cell) -> str:
+    cx, cy = cell
+    for value in (cx, cy):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise KeyExpressionError(f"cell coordinates must be ints, got {cell!r}")
+    return f"{_CELL}/{cx}/{cy}"
+
+
+def state_key(robot_id: int, cell: Cell) -> str:
+    """Key a robot in ``cell`` publishes its state on.
+
+    >>> state_key(3, (0, -1))
+    'formation/v1/cell/0/-1/robot/3/state'
+    """
+    robot = _robot_segment(robot_id).removeprefix(f"{KEY_PREFIX}/")
+    return f"{_cell_segment(cell)}/{robot}/state"
+
+
+def cell_states_key(cell: Cell) -> str:
+    """Key expression matching the state of every robot in ``cell``.
+
+    >>> cell_states_key((2, 5))
+    'formation/v1/cell/2/5/robot/*/state'
+    """
+    return f"{_cell_segment(cell)}/robot/*/state"
+
+
+def robot_states_key(robot_id: int) -> str:
+    """Key expression matching one robot's state in whatever cell it is.
+
+    >>> robot_states_key(4)
+    'formation/v1/cell/*/*/robot/4/state'
+    """
+    robot = _robot_segment(robot_id).removeprefix(f"{KEY_PREFIX}/")
+    return f"{_CELL}/*/*/{robot}/state"
 
 
 def state_key_all() -> str:
-    """Key expression matching every robot's state.
+    """Key expression matching every robot's state (fleet-wide: start-up, tools, tests).
 
     >>> state_key_all()
-    'formation/v1/robot/*/state'
+    'formation/v1/cell/*/*/robot/*/state'
     """
-    return f"{_ROBOT}/*/state"
+    return f"{_CELL}/*/*/robot/*/state"
 
 
 def liveliness_key(robot_id: int) -> str:
@@ -157,20 +224,34 @@ def robot_id_from_key(key: str) -> int:
 
     >>> robot_id_from_key("formation/v1/robot/12/alive")
     12
+    >>> robot_id_from_key("formation/v1/cell/-3/7/robot/5/state")
+    5
 
     Raises
     ------
     KeyExpressionError
         If ``key`` is not a per-robot key of this rig.
     """
-    prefix = f"{_ROBOT}/"
     key = str(key)
-    segment, _, suffix = key.removeprefix(prefix).partition("/")
-    canonical = segment.isascii() and segment.isdigit() and segment == str(int(segment))
-    if not key.startswith(prefix) or suffix not in _SUFFIXES or not canonical \
+    rest = key
+    if key.startswith(f"{_CELL}/"):
+        # a state key: cell/<cx>/<cy>/robot/<id>/state, with canonical integer cells
+        parts = key.removeprefix(f"{_CELL}/").split("/", 2)
+        if len(parts) != 3 or not all(_canonical_int(p, signed=True) for p in parts[:2]):
+            raise KeyExpressionError(f"not a per-robot key of {KEY_PREFIX}: {key!r}")
+        rest = f"{KEY_PREFIX}/{parts[2]}"
+    prefix = f"{_ROBOT}/"
+    segment, _, suffix = rest.removeprefix(prefix).partition("/")
+    allowed = ("state",) if rest is not key else ("alive", "ready")
+    if not rest.startswith(prefix) or suffix not in allowed or not _canonical_int(segment, signed=False) \
             or int(segment) > MAX_ROBOT_ID:
-        raise KeyExpressionError(f"not a per-robot key of {_ROBOT}: {key!r}")
+        raise KeyExpressionError(f"not a per-robot key of {KEY_PREFIX}: {key!r}")
     return int(segment)
+
+
+def _canonical_int(text: str, *, signed: bool) -> bool:
+    digits = text[1:] if signed and text.startswith("-") else text
+    return digits.isascii() and digits.isdigit() and text == str(int(text))
 
 
 # --------------------------------------------------------------------------

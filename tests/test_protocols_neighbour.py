@@ -26,12 +26,16 @@ from protocols.neighbour import (
     NeighbourState,
     NeighbourStatus,
     PayloadError,
+    cell_of,
+    cell_states_key,
+    cells_around,
     liveliness_key,
     liveliness_key_all,
     pack_state,
     ready_key,
     ready_key_all,
     robot_id_from_key,
+    robot_states_key,
     state_key,
     state_key_all,
     truth_key,
@@ -141,14 +145,21 @@ def test_payload_from_another_robot_is_refused() -> None:
 
 def test_key_expressions() -> None:
     assert KEY_PREFIX == "formation/v1"
-    assert state_key(0) == "formation/v1/robot/0/state"
-    assert state_key_all() == "formation/v1/robot/*/state"
+    assert state_key(0, (0, 0)) == "formation/v1/cell/0/0/robot/0/state"
+    assert state_key(9, (-12, 3)) == "formation/v1/cell/-12/3/robot/9/state"
+    assert cell_states_key((-1, 2)) == "formation/v1/cell/-1/2/robot/*/state"
+    assert robot_states_key(7) == "formation/v1/cell/*/*/robot/7/state"
+    assert state_key_all() == "formation/v1/cell/*/*/robot/*/state"
     assert liveliness_key(255) == "formation/v1/robot/255/alive"
     assert liveliness_key_all() == "formation/v1/robot/*/alive"
     assert ready_key(7) == "formation/v1/robot/7/ready"
     assert ready_key_all() == "formation/v1/robot/*/ready"
     assert truth_key() == "formation/v1/plant/truth"
-    for make in (state_key, liveliness_key, ready_key):
+    assert robot_id_from_key(state_key(42, (-5, 0))) == 42
+    for bad_cell in ((0.5, 0), (True, 0), ("1", 2)):
+        with pytest.raises(KeyExpressionError):
+            state_key(1, bad_cell)  # type: ignore[arg-type]
+    for make in (lambda j: state_key(j, (0, 0)), liveliness_key, ready_key):
         assert robot_id_from_key(make(42)) == 42
         for bad in (-1, 256, True, "3"):
             with pytest.raises(KeyExpressionError):
@@ -159,6 +170,9 @@ def test_key_expressions() -> None:
     "formation/v1/robot/*/state", "formation/v1/robot/03/state", "formation/v1/robot/256/alive",
     "formation/v2/robot/1/state", "x/formation/v1/robot/1/state", "formation/v1/robot/1/pose",
     "formation/v1/robot/1/state/extra", "formation/v1/robot/\u00b2/state", "",
+    "formation/v1/robot/1/state", "formation/v1/cell/0/0/robot/1/alive", "formation/v1/cell/01/0/robot/1/state",
+    "formation/v1/cell/-0/0/robot/1/state", "formation/v1/cell/*/0/robot/1/state", "formation/v1/cell/0/robot/1/state",
+    "formation/v1/cell/*/*/robot/1/state",
 ])
 def test_foreign_keys_are_refused(key: str) -> None:
     with pytest.raises(KeyExpressionError):
@@ -200,3 +214,14 @@ def test_importing_the_codecs_loads_no_io_modules() -> None:
                             check=True, cwd=PACKAGE.parent, timeout=60)
     loaded = {name.split(".")[0] for name in result.stdout.split()}
     assert not loaded & {"can", "zenoh", "pymavlink", "socket", "logging", "cantools"}
+
+
+@given(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6), st.floats(0.1, 100.0))
+def test_a_cell_and_its_neighbours_hold_every_point_within_one_cell_size(x: float, y: float, size: float) -> None:
+    """What the spatial subscriptions rely on: with cells of ``L_max``, everything within
+    ``L_max`` of a robot is in the 3x3 cells around the robot's own."""
+    around = set(cells_around(cell_of(x, y, size), 1))
+    for angle in range(0, 360, 15):
+        px, py = x + 0.999 * size * math.cos(math.radians(angle)), y + 0.999 * size * math.sin(math.radians(angle))
+        assert cell_of(px, py, size) in around
+    assert len(cells_around((0, 0), 2)) == 25 and (2, -2) in cells_around((0, 0), 2)

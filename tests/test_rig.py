@@ -106,7 +106,7 @@ def test_bad_frames_and_payloads_are_counted_and_change_nothing(tmp_path) -> Non
                     bus.send(can.Message(arbitration_id=arb, data=data[:-1] + bytes([data[-1] ^ 0x5A]),
                                          is_extended_id=False))  # bad CRC
                     bus.send(can.Message(arbitration_id=arb, data=data[:5], is_extended_id=False))  # short
-                    session.put(state_key(2), b"not a state" + bytes(k % 50))
+                    session.put(state_key(2, (0, 0)), b"not a state" + bytes(k % 50))  # for its partners
                     stop.wait(0.02)
             except (OSError, can.CanError):
                 pass  # the run ended and the medium went away

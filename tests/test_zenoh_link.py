@@ -152,15 +152,16 @@ def test_garbage_is_counted_and_dropped(client, fleet):
     rng = random.Random(3)
     rogue = client()
     put = {"congestion_control": zenoh.CongestionControl.BLOCK}
-    rogue.put(state_key(1), b"garbage", **put)
-    rogue.put(state_key(1), pack_state(random_state(rng, 2, 0)), **put)  # robot 2's state on robot 1's key
-    rogue.put("formation/v1/robot/007/state", pack_state(random_state(rng, 7, 0)), **put)
-    rogue.delete(state_key(1), **put)
+    key = state_key(1, (0, 0))
+    rogue.put(key, b"garbage", **put)
+    rogue.put(key, pack_state(random_state(rng, 2, 0)), **put)  # robot 2's state on robot 1's key
+    rogue.put("formation/v1/cell/0/0/robot/007/state", pack_state(random_state(rng, 7, 0)), **put)
+    rogue.delete(key, **put)
     bad = bytearray(pack_state(random_state(rng, 1, 0)))
     bad[0] = 99  # unknown schema version
-    rogue.put(state_key(1), bytes(bad), **put)
+    rogue.put(key, bytes(bad), **put)
     good = random_state(rng, 1, 5)
-    rogue.put(state_key(1), pack_state(good), **put)  # same session, so it arrives after the bad ones
+    rogue.put(key, pack_state(good), **put)  # same session, so it arrives after the bad ones
     for link in (fleet[0], fleet[2]):
         assert [pack_state(s) for s in collect(link, 1)] == [pack_state(good)]
         assert link.stats.bad_payloads == 5 and link.stats.received == 1
@@ -169,7 +170,7 @@ def test_garbage_is_counted_and_dropped(client, fleet):
 
 
 def test_state_on_own_key_from_another_session_counts_as_duplicate_id(client, fleet):
-    client().put(state_key(0), pack_state(random_state(random.Random(4), 0, 0)))
+    client().put(state_key(0, (3, -2)), pack_state(random_state(random.Random(4), 0, 0)))
     fleet[1].publish(random_state(random.Random(5), 1, 1))
     assert [s.robot_id for s in collect(fleet[0], 1)] == [1]
     assert fleet[0].stats.duplicate_id == 1 and fleet[0].stats.received == 1
