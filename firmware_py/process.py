@@ -69,6 +69,7 @@ class FirmwareProcess:
         self.presence = PresenceWatcher(self.session)
         self.peers = frozenset(self.config.peer_ids)
         self.history: dict[int, deque[NeighbourState]] = {}  # the robots heard (and still watched)
+        self._watched_cells: set[tuple[int, int]] | None = None  # None: the whole fleet (the start)
         self.dead: set[int] = set()
         self._picked_for: int | None = None  # lockstep: the exchange stamp whose states ``_picked`` holds
         self._picked: dict[int, NeighbourState] = {}
@@ -117,8 +118,11 @@ class FirmwareProcess:
 
     # ----- ports -----
     def _store(self, states: list[NeighbourState]) -> None:
+        watched, size, partners = self._watched_cells, self.link.cell_size_m, self.core.partner_ids
         for s in states:
-            if s.robot_id in self.peers:
+            if s.robot_id in self.peers and (watched is None or s.robot_id in partners
+                                             or cell_of(s.hx_m, s.hy_m, size) in watched):
+                # (a state from outside the watched area is a late one of the fleet-wide start)
                 history = self.history.get(s.robot_id)
                 if history is None:
                     history = self.history[s.robot_id] = deque(maxlen=HISTORY)
@@ -146,7 +150,7 @@ class FirmwareProcess:
         assert self.link.cell is not None
         partners = self.core.partner_ids
         self.link.watch_area(cells_around(self.link.cell, WATCH_RADIUS_CELLS), partners)
-        watched = set(cells_around(self.link.cell, WATCH_RADIUS_CELLS))
+        self._watched_cells = watched = set(cells_around(self.link.cell, WATCH_RADIUS_CELLS))
         size = self.link.cell_size_m
         for j in [j for j, h in self.history.items()
                   if j not in partners and cell_of(h[-1].hx_m, h[-1].hy_m, size) not in watched]:

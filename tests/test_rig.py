@@ -140,3 +140,47 @@ def _good_feedback() -> tuple[int, bytes]:
     from protocols.can_codec import Wheel, WheelFeedback
 
     return CODEC.encode(WheelFeedback(Wheel.RIGHT, 123, 0.1, 0))
+
+
+def _chain_scenario(followers: int, spacing_m: float) -> str:
+    """A leader and a chain of followers, each ``spacing_m`` behind its parent (slots are relative
+    to the leader, in the formation frame: x along the leader's start heading, +y world)."""
+    text = load_scenario().to_toml().split("[[followers]]")[0]
+    for old, new in (("radius_m = 3.0", "radius_m = 30.0"), ('name = "wedge-circle"', 'name = "chain"'),
+                     ("[leader]\ninitial_pose = [\n    3.0,", "[leader]\ninitial_pose = [\n    30.0,"),
+                     ("[mavlink]\nenabled = true", "[mavlink]\nenabled = false")):
+        assert old in text
+        text = text.replace(old, new)
+    for k in range(1, followers + 1):
+        text += (f"[[followers]]\nparent = {k - 1}\nslot_m = [-{spacing_m * k:.3f}, 0.0]\n"
+                 f"initial_pose = [{30.0 - 0.1:.3f}, {-spacing_m * k + 0.05:.3f}, 1.5707963]\n\n")
+    return text
+
+
+def test_spatial_subscriptions_receive_only_neighbours_and_stay_exact(tmp_path) -> None:  # noqa: ANN001
+    """Eight robots in a 12.6 m chain: each firmware receives only the states of robots within
+    its 5x5 cells of L_max (and of its partners), and lockstep still equals in-process bit for bit."""
+    from hil.scenario import parse_scenario
+
+    s = parse_scenario(_chain_scenario(7, 1.8), "chain").with_overrides(duration_s=1.5)
+    assert s.robot_count == 8 and s.bounds.l_max_m == 2.0
+    outcome = run_rig(s, "lockstep", tmp_path, progress=False)
+    _assert_all_gone(outcome.children)
+    assert outcome.failure is None, outcome.failure
+    assert outcome.record is not None
+    assert np.array_equal(outcome.record.truth, run_inprocess(s, progress=False).truth)  # bit for bit
+    robots = {r["robot"]: r for r in outcome.record.timing["robots"]}
+    # Follower k's point is near y = -1.8 k + 0.05, in cell row floor(y / 2): rows 0 (the leader,
+    # once it has moved), -1, -2, -3, -4, -5, -6, -7. A firmware watches the rows within two
+    # of its own, plus its partners (parent and children here).
+    assert robots[0]["robots_watched_at_end"] == [1, 2]
+    assert robots[4]["robots_watched_at_end"] == [2, 3, 5, 6]
+    assert robots[7]["robots_watched_at_end"] == [5, 6]
+    exchanges = s.ticks // s.exchange_every
+    # Fleet-wide, each would receive 7 states per exchange; robot 7 watched two robots all along
+    # (plus the start states and what was in flight when it narrowed), the leader two or three.
+    received = {k: r["neighbour_link"]["received"] for k, r in robots.items()}
+    print("states received per robot:", received, "over", exchanges, "exchanges")
+    assert received[7] <= 2 * exchanges + 2 * 7
+    assert received[0] <= 3 * exchanges + 2 * 7
+    assert all(r["neighbours_given_up"] == [] for r in robots.values())

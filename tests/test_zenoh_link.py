@@ -18,7 +18,7 @@ import zenoh
 
 from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_ready, wait_ready
 from hil.zenoh_setup import ZenohRouter, client_config, open_client, router_config
-from protocols.neighbour import NeighbourState, NeighbourStatus, pack_state, state_key
+from protocols.neighbour import NeighbourState, NeighbourStatus, cells_around, pack_state, state_key
 
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[1]
@@ -263,3 +263,30 @@ def test_states_cross_processes(router, client, child_processes):
         out, err = child.communicate(timeout=WAIT_S)
     assert child.returncode == 0, err
     assert out.split() == ["done", str(count), "0"]
+
+
+def _at(robot_id: int, tick: int, x_m: float) -> NeighbourState:
+    return NeighbourState(robot_id, tick, tick, x_m, 0.5, 0.0, x_m, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def test_watch_area_delivers_the_cells_around_and_the_partners_only(fleet):
+    """Cells of 2 m: robot 0 in cell (0, 0) watches cells x -2..2 and its partner 2 anywhere."""
+    watcher, mover, partner = fleet
+    watcher.publish(_at(0, 0, 1.0))
+    watcher.watch_area(cells_around(watcher.cell, 2), partners=[2])
+    assert not watcher.watching_all
+    time.sleep(0.5)  # the narrowing reaches the other sessions (declarations propagate asynchronously)
+    watcher.poll()
+    mover.publish(_at(1, 1, 10.5))  # cell 5: not watched
+    partner.publish(_at(2, 1, 40.5))  # cell 20: not in the area, but a partner
+    mover.publish(_at(1, 2, 4.5))  # cell 2, watched (the crossing is also put on cell 5's key)
+    mover.publish(_at(1, 3, 5.5))  # still cell 2
+    mover.publish(_at(1, 4, 6.5))  # crosses into cell 3: put on cell 2's key too, so robot 0 sees it leave
+    mover.publish(_at(1, 5, 7.5))  # cell 3: not watched
+    partner.publish(_at(2, 6, 0.5))  # crosses from cell 20 into the area: three deliveries, one kept
+    got = collect(watcher, 5)
+    time.sleep(0.3)
+    got += watcher.poll()
+    assert [(s.robot_id, s.tick) for s in got if s.robot_id == 1] == [(1, 2), (1, 3), (1, 4)]
+    assert [(s.robot_id, s.tick) for s in got if s.robot_id == 2] == [(2, 1), (2, 6)]
+    assert watcher.stats.overlap_duplicates == 2  # (old cell's key; new cell's key by partner and by cell)

@@ -9,7 +9,7 @@ holds every other robot's state for that tick, then goes on to the next.
 No CAN, no control maths, no physics.
 
 ``--mode link`` (default) goes through :class:`firmware_py.neighbour_link.NeighbourLink`
-(pack, BLOCK publisher, FIFO subscriber, unpack, bounded ``wait``): what a
+(pack, BLOCK publisher, callback queue, unpack, bounded ``wait``): what a
 firmware gets. ``--mode raw`` uses zenoh directly with a blocking ``recv()``
 and no codec: the floor of Zenoh itself.
 
@@ -77,7 +77,7 @@ def _robot_link(port: int, robot_id: int, robots: int, ticks: int, warmup: int) 
 
 
 def _robot_raw(port: int, robot_id: int, robots: int, ticks: int, warmup: int) -> None:
-    own = state_key(robot_id)
+    own = state_key(robot_id, (0, 0))  # one cell: every robot here is everyone's neighbour
     with open_client(port) as session:
         publisher = session.declare_publisher(own, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         subscriber = session.declare_subscriber(state_key_all(), zenoh.handlers.FifoChannel(4096))
