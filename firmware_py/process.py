@@ -8,9 +8,11 @@ and neighbour states, call ``FirmwareCore.step`` (pure), send the voltage
 frame, publish the state on exchange ticks, record timing.
 
 Lockstep: driven by SYNC(k) from the plant; before computing tick k it
-waits until it holds every live neighbour's state of the latest exchange
-tick before k (the initial states for k = 0) and uses exactly those, so
-runs are deterministic. Real time: its own loop on absolute deadlines from
+waits until it holds the state of the latest exchange tick before k of
+every live robot it needs — at k = 0 the whole fleet's start states, then
+its partners and the robots in the cells around its own (spatial
+subscriptions, see ``_watch_around``) — and uses exactly those, so runs
+are deterministic. Real time: its own loop on absolute deadlines from
 the moment SYNC(0) arrives, using the latest feedback and neighbour states.
 Writes ``timing/robot<k>.json`` at the end.
 """
@@ -129,7 +131,8 @@ class FirmwareProcess:
                 history.append(s)
 
     def _publish(self, state: NeighbourState) -> None:
-        """Publish; then watch the cells around this robot's and its partners (see ``_watched``)."""
+        """Publish; from the first state after tick 0 on, and whenever this robot changes cells,
+        watch the cells around its own and its partners (``_watch_around``)."""
         cell_before = self.link.cell
         self.link.publish(state)
         if self.core.controller is not None and (self.link.watching_all or self.link.cell != cell_before):
