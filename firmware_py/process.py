@@ -26,6 +26,7 @@ import time
 from collections import deque
 
 import can
+import numpy as np
 
 from firmware_py.can_frames import FirmwareFrames
 from firmware_py.firmware import FirmwareCore, WheelFeedbackSample
@@ -341,6 +342,10 @@ class FirmwareProcess:
             },
             "gains": dataclasses.asdict(self.core.config.gains),
         }, indent=2) + "\n")
+        # The samples behind the summaries (timing.png plots their distributions) [ns].
+        np.savez_compressed(out / f"robot{self.robot}_samples.npz", compute=self.compute.samples(),
+                            feedback_to_voltage=self.feedback_to_voltage.samples(),
+                            wake_lateness=self.wake_lateness.samples())
 
     def close(self) -> None:
         if self.ground is not None:

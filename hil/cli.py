@@ -133,9 +133,10 @@ def _cmd_report(args: argparse.Namespace) -> int:
     result = evaluate(scenario, truth)
     summary.update(objectives=result["objectives"], edges=result["edges"], all_pass=result["all_pass"])
     if not args.no_plots:
-        from hil.plots import write_plots
+        from hil.plots import write_plots, write_timing_plot
 
         write_plots(scenario, truth, run)
+        write_timing_plot(summary.get("timing") or {}, run)
     text = report_text(summary)
     (run / "report.md").write_text(text, encoding="utf-8")
     print(text)

@@ -1,8 +1,11 @@
-"""Plots of a run, from ground truth (PNG, matplotlib's non-interactive backend)."""
+"""Plots of a run (PNG, matplotlib's non-interactive backend): from ground truth, and for
+the rig's runs the timing (``timing.png``, from ``summary.json``'s timing and the samples
+the firmware processes leave in ``timing/``)."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -125,3 +128,78 @@ def _wheels(s: Scenario, v: TruthView, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     return path
+
+
+_TIMING_SERIES = (("feedback_to_voltage", "feedback -> voltage frame latency"),
+                  ("compute", "control step"), ("wake_lateness", "wake-up lateness (real time)"))
+
+
+def write_timing_plot(timing: dict[str, Any], run_dir: Path) -> Path | None:
+    """``timing.png`` of a rig run: per robot, the distribution tails of the feedback-to-voltage
+    latency, the control step and (real time) the wake-up lateness, as exceedance curves
+    (the fraction of cycles above a value: p99 is where a curve crosses 0.01); and the CPU
+    time per tick of every process. None for an in-process run (no timing)."""
+    robots = timing.get("robots") or []
+    if not robots:
+        return None
+    samples: dict[int, dict[str, np.ndarray]] = {}
+    for r in robots:
+        path = run_dir / "timing" / f"robot{r['robot']}_samples.npz"
+        if path.exists():
+            with np.load(path) as data:
+                samples[int(r["robot"])] = {name: data[name] for name in data.files}
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+    colours = plt.cm.tab10(np.arange(max(len(robots), 1)))
+    for ax, (name, title) in zip(axes.flat[:3], _TIMING_SERIES, strict=True):
+        drawn = False
+        for k, series in sorted(samples.items()):
+            values_us = np.sort(series.get(name, np.empty(0))) / 1e3
+            values_us = values_us[values_us > 0]
+            if len(values_us) < 2:
+                continue
+            above = 1.0 - np.arange(len(values_us)) / len(values_us)
+            ax.step(values_us, above, where="post", lw=0.9, color=colours[k % len(colours)],
+                    label="leader" if k == 0 else f"robot {k}")
+            drawn = True
+        ax.set_title(title, fontsize=10)
+        if drawn:
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.axhline(0.01, color="0.5", lw=0.6, ls="--")
+            ax.set_xlabel("[µs]")
+            ax.set_ylabel("fraction of cycles above")
+            ax.legend(fontsize=7)
+            ax.grid(alpha=0.3, which="both")
+        else:
+            ax.text(0.5, 0.5, "no samples (lockstep runs have no wall-clock deadline)"
+                    if name == "wake_lateness" else "no samples", ha="center", va="center",
+                    transform=ax.transAxes, fontsize=9)
+            ax.set_axis_off()
+    _cpu_bars(axes.flat[3], timing)
+    fig.suptitle(f"rig timing ({robots[0].get('mode', '?')}): per robot, and CPU per tick", fontsize=11)
+    fig.tight_layout()
+    path = run_dir / "timing.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _cpu_bars(ax: Any, timing: dict[str, Any]) -> None:
+    plant = timing.get("plant") or {}
+    ticks = plant.get("ticks")
+    rows = [("CAN medium", (timing.get("medium") or {}).get("cpu_s")), ("plant", plant.get("cpu_s"))]
+    rows += [(f"robot {r['robot']}", r.get("cpu_s")) for r in timing.get("robots") or []]
+    rows.append(("launcher", (timing.get("launcher") or {}).get("cpu_s")))
+    known = [(label, cpu * 1e6 / ticks) for label, cpu in rows if cpu is not None and ticks]
+    if not known:
+        ax.text(0.5, 0.5, "no CPU figures", ha="center", va="center", transform=ax.transAxes)
+        ax.set_axis_off()
+        return
+    labels = [label for label, _ in known]
+    values = [us for _, us in known]
+    ax.barh(range(len(values)), values, color="tab:gray")
+    ax.set_yticks(range(len(values)), labels, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("CPU time per tick [µs] (all threads)")
+    ax.set_title(f"CPU per tick: {sum(values):.0f} µs in all", fontsize=10)
+    ax.grid(alpha=0.3, axis="x")

@@ -97,9 +97,10 @@ def write_run_directory(record: RunRecord, out: Path, plots: bool = True,
     (out / "scenario.toml").write_text(record.scenario.to_toml(), encoding="utf-8")
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     if plots:
-        from hil.plots import write_plots  # matplotlib only where plots are wanted
+        from hil.plots import write_plots, write_timing_plot  # matplotlib only where plots are wanted
 
         write_plots(record.scenario, record.truth, out)
+        write_timing_plot(record.timing, out)
     (out / "report.md").write_text(report_text(summary), encoding="utf-8")
     return summary
 
