@@ -8,7 +8,9 @@ The in-process runner and the firmware process call exactly this.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import struct
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, NamedTuple
@@ -32,6 +34,9 @@ from firmware_py.paths import CirclePath, PathSample, WaypointPath
 from protocols.neighbour import NeighbourState, NeighbourStatus
 
 MISSION_SPEED_M_S = 0.2  # the leader's cruise speed along a mission
+
+
+_VOLTAGE_PAIR = struct.Struct("<dd")
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,6 +71,12 @@ class FirmwareConfig:
     @property
     def period_s(self) -> float:
         return self.period_ns * 1e-9
+
+    def tick_time_s(self, tick: int) -> float:
+        """Sample time of ``tick`` [s]. Every runner (lockstep, real time, in-process) takes
+        it from here: ``tick * period_s`` differs from it in the last bit on a quarter of
+        the ticks, which was enough to part the modes' ground truths after thousands of ticks."""
+        return tick * self.period_ns * 1e-9
 
     @property
     def is_leader(self) -> bool:
@@ -112,6 +123,7 @@ class FirmwareCore:
         self.lost_neighbours: tuple[int, ...] = ()  # partners without a fresh state
         self.partner_ids: frozenset[int] = frozenset()
         self.non_finite_outputs = 0
+        self._outputs = hashlib.blake2b(digest_size=16)  # see output_digest
         self.armed = True
         self.hold = False
         # The leader's reference: its configured path, replaced by a mission or a guided target.
@@ -255,7 +267,14 @@ class FirmwareCore:
         if not (math.isfinite(right_v) and math.isfinite(left_v)):
             self.non_finite_outputs += 1
             right_v = left_v = 0.0
+        self._outputs.update(_VOLTAGE_PAIR.pack(right_v, left_v))
         return FirmwareOutput(right_v, left_v, out.right_saturated, out.left_saturated)
+
+    @property
+    def output_digest(self) -> str:
+        """A fingerprint of every voltage the law has computed, bit for bit (before the CAN
+        frame quantises it): two runs whose firmware computed the same agree on it."""
+        return self._outputs.hexdigest()
 
     def initial_state(self) -> NeighbourState:
         """The state published before tick 0 (the start-up barrier): at rest.

@@ -11,7 +11,7 @@ Lockstep: driven by SYNC(k) from the plant; before computing tick k it
 waits until it holds the state of the latest exchange tick before k of
 every live robot it needs — at k = 0 the whole fleet's start states, then
 its partners and the robots in the cells around its own (spatial
-subscriptions, see ``_watch_around``) — and uses exactly those, so runs
+subscriptions, see ``firmware_py.neighbour_table``) — and uses exactly those, so runs
 are deterministic. Real time: its own loop on absolute deadlines from
 the moment SYNC(0) arrives, using the latest feedback and neighbour states.
 Writes ``timing/robot<k>.json`` at the end.
@@ -23,7 +23,6 @@ import dataclasses
 import json
 import sys
 import time
-from collections import deque
 
 import can
 import numpy as np
@@ -34,6 +33,7 @@ from firmware_py.ground_link import GroundLink, gain_parameters
 from firmware_py.mavlink_port import UdpMavlinkPort
 from firmware_py.mavlink_vehicle import MavlinkConfig
 from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_ready
+from firmware_py.neighbour_table import NeighbourTable
 from hil.canbus import open_bus, quiet_socketcand_client_logs
 from hil.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns
 from hil.fleet import firmware_config
@@ -42,14 +42,12 @@ from hil.scenario import GAIN_KEYS, load_scenario
 from hil.timing import LatencyStats
 from hil.zenoh_setup import open_client
 from protocols.can_codec import RobotCanCodec, Sync, WheelFeedback
-from protocols.neighbour import NeighbourState, cell_of, cells_around
+from protocols.neighbour import NeighbourState
 
 NEIGHBOUR_WAIT_S = 5.0  # lockstep: a neighbour silent this long (wall) is given up as dead
 IDLE_EXIT_S = 10.0  # no frame at all for this long: the plant is gone, stop
 READY_TIMEOUT_S = 60.0
 MAVLINK_SERVICE_HZ = 100.0  # how often the ground link is serviced (simulated time)
-HISTORY = 4  # states kept per neighbour (lockstep picks the one of the required exchange)
-WATCH_RADIUS_CELLS = 2  # the 5x5 cells of L_max around this robot's are watched (see _watch_around)
 
 
 class FirmwareProcess:
@@ -70,12 +68,7 @@ class FirmwareProcess:
         self.link = NeighbourLink(self.session, self.robot, reliable=args.mode == "lockstep",
                                   cell_size_m=self.scenario.bounds.l_max_m)
         self.presence = PresenceWatcher(self.session)
-        self.peers = frozenset(self.config.peer_ids)
-        self.history: dict[int, deque[NeighbourState]] = {}  # the robots heard (and still watched)
-        self._watched_cells: set[tuple[int, int]] | None = None  # None: the whole fleet (the start)
-        self.dead: set[int] = set()
-        self._picked_for: int | None = None  # lockstep: the exchange stamp whose states ``_picked`` holds
-        self._picked: dict[int, NeighbourState] = {}
+        self.neighbours = NeighbourTable(self.config.peer_ids, self.scenario.bounds.l_max_m)
         self.compute = LatencyStats()
         self.neighbour_wait = LatencyStats()  # lockstep: waiting for and picking the neighbour states
         self.can_send = LatencyStats()
@@ -120,100 +113,50 @@ class FirmwareProcess:
         self.mavlink_time.add(monotonic_ns() - start)
 
     # ----- ports -----
-    def _store(self, states: list[NeighbourState]) -> None:
-        watched, size, partners = self._watched_cells, self.link.cell_size_m, self.core.partner_ids
-        for s in states:
-            if s.robot_id in self.peers and (watched is None or s.robot_id in partners
-                                             or cell_of(s.hx_m, s.hy_m, size) in watched):
-                # (a state from outside the watched area is a late one of the fleet-wide start)
-                history = self.history.get(s.robot_id)
-                if history is None:
-                    history = self.history[s.robot_id] = deque(maxlen=HISTORY)
-                history.append(s)
-
     def _publish(self, state: NeighbourState) -> None:
         """Publish; from the first state after tick 0 on, and whenever this robot changes cells,
-        watch the cells around its own and its partners (``_watch_around``)."""
+        watch the cells around its own and its partners (spatial subscriptions, see
+        ``firmware_py.neighbour_table``)."""
         cell_before = self.link.cell
         self.link.publish(state)
         if self.core.controller is not None and (self.link.watching_all or self.link.cell != cell_before):
-            self._watch_around()
-
-    def _watch_around(self) -> None:
-        """Spatial subscriptions (scale): receive the states of the 5x5 cells around this
-        robot's (cells of ``L_max``) and of its partners; forget robots no longer watched.
-
-        Lockstep waits only for partners and for robots last seen in the 3x3 cells around
-        (everything within ``L_max``); the two-cell margin of the watched area means such a
-        robot stays watched while either of the two moves a cell, and a robot that crosses
-        into another cell publishes on both cells, so it is never waited for in vain.
-        A robot that enters the 3x3 area from outside is more than ``L_max`` away, where
-        its state changes nothing in the law (no row), so when it is first taken into
-        account does not change the result.
-        """
-        assert self.link.cell is not None
-        partners = self.core.partner_ids
-        self.link.watch_area(cells_around(self.link.cell, WATCH_RADIUS_CELLS), partners)
-        self._watched_cells = watched = set(cells_around(self.link.cell, WATCH_RADIUS_CELLS))
-        size = self.link.cell_size_m
-        for j in [j for j, h in self.history.items()
-                  if j not in partners and cell_of(h[-1].hx_m, h[-1].hy_m, size) not in watched]:
-            del self.history[j]
-
-    def _awaited(self) -> list[int]:
-        """Lockstep: the robots whose state of the required exchange this tick must hold."""
-        if self.link.watching_all:  # tick 0: every robot's start state (the law classifies its pairs on them)
-            return [j for j in self.peers if j not in self.dead]
-        assert self.link.cell is not None
-        near = set(cells_around(self.link.cell, 1))
-        size = self.link.cell_size_m
-        partners = self.core.partner_ids
-        return [j for j, h in self.history.items() if j not in self.dead
-                and (j in partners or cell_of(h[-1].hx_m, h[-1].hy_m, size) in near)] + \
-            [j for j in partners if j not in self.history and j not in self.dead]
+            assert self.link.cell is not None
+            cells = self.neighbours.watch(self.link.cell, self.core.partner_ids)
+            self.link.watch_area(cells, self.core.partner_ids)
 
     def _note_departures(self) -> None:
         _appeared, gone = self.presence.poll()
         for j in gone:
-            if j in self.peers and j not in self.dead:
-                self.dead.add(j)
+            if j in self.neighbours.peers and j not in self.neighbours.dead:
+                self.neighbours.dead.add(j)
                 print(f"robot {self.robot}: neighbour {j} left (liveliness lost)", file=sys.stderr, flush=True)
 
     def _states_for(self, tick: int) -> dict[int, NeighbourState]:
-        """Lockstep: wait for, then pick, each neighbour's state of the exchange before ``tick``.
-
-        The pick only changes when the required exchange does (once per exchange
-        period): between, the same table serves and Zenoh is not touched.
-        """
+        """Lockstep: wait for, then pick, the states of the exchange before ``tick`` of every
+        robot the table awaits. Between exchanges the same pick serves and Zenoh is not touched."""
         period, every = self.config.period_ns, self.scenario.exchange_every
         required = -period if tick == 0 else ((tick - 1) // every) * every * period
-        if required == self._picked_for:
-            return self._picked
+        table = self.neighbours
+        if table.picked_for(required):
+            return table.pick(required)
         give_up = time.monotonic() + NEIGHBOUR_WAIT_S
         while True:
-            self._store(self.link.poll())
+            table.store(self.link.poll())
             self._note_departures()
-            missing = [j for j in self._awaited()
-                       if j not in self.history or not any(s.stamp_ns >= required for s in self.history[j])]
+            missing = table.missing(required)
             if not missing:
                 break
             if time.monotonic() > give_up:
                 print(f"robot {self.robot}: no state from {missing} for tick {tick}; treating them as lost",
                       file=sys.stderr, flush=True)
-                self.dead.update(missing)
+                table.dead.update(missing)
                 break
-            self._store(self.link.wait(0.2))
-        table = {}
-        for j, h in self.history.items():
-            eligible = [s for s in h if s.stamp_ns <= required]
-            if eligible:
-                table[j] = eligible[-1]
-        self._picked_for, self._picked = required, table
-        return table
+            table.store(self.link.wait(0.2))
+        return table.pick(required)
 
     def _latest_states(self) -> dict[int, NeighbourState]:
-        self._store(self.link.poll())
-        return {j: h[-1] for j, h in self.history.items() if h}
+        self.neighbours.store(self.link.poll())
+        return self.neighbours.latest()
 
     def _take_frames(self, timeout_s: float) -> Sync | None:
         """Lockstep: read frames until a SYNC arrives (returned) or the bus is quiet for ``timeout_s``."""
@@ -261,7 +204,7 @@ class FirmwareProcess:
             neighbours = self._states_for(tick)
             feedback = self.frames.feedback() or WheelFeedbackSample(0, 0, 0.0, 0.0)
             t1 = monotonic_ns()
-            out = self.core.step(tick, tick * self.config.period_s, feedback, neighbours)
+            out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours)
             t2 = monotonic_ns()
             self._send(out.right_v, out.left_v)
             self.neighbour_wait.add(t1 - t0)
@@ -269,7 +212,7 @@ class FirmwareProcess:
             self.can_send.add(monotonic_ns() - t2)
             if tick % every == 0:
                 self._publish(self.core.published_state())
-            self._service_ground(tick * self.config.period_s)
+            self._service_ground(self.config.tick_time_s(tick))
             expected += 1
             self.ticks_done = expected
 
@@ -305,14 +248,14 @@ class FirmwareProcess:
             last_sample = sample_tick
             neighbours = self._latest_states()
             start = monotonic_ns()
-            out = self.core.step(tick, tick * period * 1e-9, feedback, neighbours,
+            out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours,
                                  dt_s=(tick - last_tick) * period * 1e-9 if last_tick >= 0 else None,
                                  feedback_dt_s=sample_dt)
             self.compute.add(monotonic_ns() - start)
             self._send(out.right_v, out.left_v)
             if tick // every != last_tick // every or last_tick < 0:
                 self._publish(self.core.published_state())
-            self._service_ground(tick * period * 1e-9)
+            self._service_ground(self.config.tick_time_s(tick))
             last_tick = tick
             self.ticks_done = tick + 1
         self.overruns, self.skipped = loop.overruns, loop.skipped
@@ -332,9 +275,10 @@ class FirmwareProcess:
             "bad_frames": stats.bad_frames, "out_of_sequence_frames": stats.out_of_sequence,
             "bad_payloads": self.link.stats.bad_payloads,
             "neighbour_link": dataclasses.asdict(self.link.stats),
-            "robots_watched_at_end": sorted(self.history),
+            "robots_watched_at_end": self.neighbours.robots,
             "non_finite_outputs": self.core.non_finite_outputs,
-            "neighbours_given_up": sorted(self.dead),
+            "output_digest": self.core.output_digest,
+            "neighbours_given_up": sorted(self.neighbours.dead),
             "mavlink_us": self.mavlink_time.summary(),
             "mavlink": None if self.ground is None else {
                 "system_id": self.robot + 1, "stats": dataclasses.asdict(self.ground.vehicle.stats),

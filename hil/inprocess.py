@@ -37,7 +37,7 @@ class RunRecord:
     columns: list[str]
     wall_s: float
     timing: dict[str, Any] = field(default_factory=dict)
-    firmware_stats: list[dict[str, int]] = field(default_factory=list)
+    firmware_stats: list[dict[str, Any]] = field(default_factory=list)
 
 
 def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
@@ -56,7 +56,7 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
     start = time.monotonic()
     for tick in range(ticks):
         now_ns = tick * period_ns
-        t_s = now_ns * 1e-9
+        t_s = cores[0].config.tick_time_s(tick)
         sample = plant.sense()
         counts, currents = sample.encoder_counts.tolist(), sample.currents_a.tolist()
         for k in range(n):
@@ -79,5 +79,6 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
     wall = time.monotonic() - start
     return RunRecord(scenario=scenario, mode="inprocess", truth=truth, columns=truth_columns(n),
                      wall_s=wall,
-                     firmware_stats=[{"bad_frames": f.stats.bad_frames,
-                                      "out_of_sequence": f.stats.out_of_sequence} for f in frames])
+                     firmware_stats=[{"bad_frames": f.stats.bad_frames, "out_of_sequence": f.stats.out_of_sequence,
+                                      "output_digest": core.output_digest}
+                                     for f, core in zip(frames, cores, strict=True)])

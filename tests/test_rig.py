@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -52,6 +53,9 @@ def test_lockstep_matches_inprocess_and_every_frame_decodes(tmp_path) -> None:  
     reference = run_inprocess(s, progress=False)
     assert outcome.record is not None
     assert np.array_equal(outcome.record.truth, reference.truth)  # bit for bit
+    # and every voltage the law computed, before the CAN frame quantises it to 1 mV
+    assert [r["output_digest"] for r in outcome.record.timing["robots"]] == \
+        [f["output_digest"] for f in reference.firmware_stats]
     for k in range(s.robot_count):
         result = decode_log(tmp_path / "can" / f"vcan{k}.log", CODEC)
         assert result.undecodable == 0
@@ -142,34 +146,19 @@ def _good_feedback() -> tuple[int, bytes]:
     return CODEC.encode(WheelFeedback(Wheel.RIGHT, 123, 0.1, 0))
 
 
-def _chain_scenario(followers: int, spacing_m: float) -> str:
-    """A leader and a chain of followers, each ``spacing_m`` behind its parent (slots are relative
-    to the leader, in the formation frame: x along the leader's start heading, +y world)."""
-    text = load_scenario().to_toml().split("[[followers]]")[0]
-    for old, new in (("radius_m = 3.0", "radius_m = 30.0"), ('name = "wedge-circle"', 'name = "chain"'),
-                     ("[leader]\ninitial_pose = [\n    3.0,", "[leader]\ninitial_pose = [\n    30.0,"),
-                     ("[mavlink]\nenabled = true", "[mavlink]\nenabled = false")):
-        assert old in text
-        text = text.replace(old, new)
-    for k in range(1, followers + 1):
-        text += (f"[[followers]]\nparent = {k - 1}\nslot_m = [-{spacing_m * k:.3f}, 0.0]\n"
-                 f"initial_pose = [{30.0 - 0.1:.3f}, {-spacing_m * k + 0.05:.3f}, 1.5707963]\n\n")
-    return text
-
-
 def test_spatial_subscriptions_receive_only_neighbours_and_stay_exact(tmp_path) -> None:  # noqa: ANN001
     """Eight robots in a 12.6 m chain: each firmware receives only the states of robots within
     its 5x5 cells of L_max (and of its partners), and lockstep still equals in-process bit for bit."""
-    from hil.scenario import parse_scenario
-
-    s = parse_scenario(_chain_scenario(7, 1.8), "chain").with_overrides(duration_s=1.5)
+    s = load_scenario(Path(__file__).parents[1] / "hil" / "scenarios" / "chain8.toml").with_overrides(duration_s=1.5)
     assert s.robot_count == 8 and s.bounds.l_max_m == 2.0
     outcome = run_rig(s, "lockstep", tmp_path, progress=False)
     _assert_all_gone(outcome.children)
     assert outcome.failure is None, outcome.failure
     assert outcome.record is not None
-    assert np.array_equal(outcome.record.truth, run_inprocess(s, progress=False).truth)  # bit for bit
+    reference = run_inprocess(s, progress=False)
+    assert np.array_equal(outcome.record.truth, reference.truth)  # bit for bit
     robots = {r["robot"]: r for r in outcome.record.timing["robots"]}
+    assert [robots[k]["output_digest"] for k in range(8)] == [f["output_digest"] for f in reference.firmware_stats]
     # Follower k's point is near y = -1.8 k + 0.05, in cell row floor(y / 2): rows 0 (the leader,
     # once it has moved), -1, -2, -3, -4, -5, -6, -7. A firmware watches the rows within two
     # of its own, plus its partners (parent and children here).

@@ -1,0 +1,128 @@
+"""Which neighbour states a firmware holds, which cells it watches, whom it waits for.
+
+Pure bookkeeping (no Zenoh, no clock): the firmware process feeds it the
+states its link delivers and asks it what lockstep must wait for and which
+states a tick uses. See ``firmware_py.neighbour_link`` for the transport
+side of the spatial subscriptions.
+
+The rules (README, "Scale"):
+
+- Until :meth:`NeighbourTable.watch` is first called the firmware hears the
+  whole fleet (the start states, from which the law classifies its pairs).
+- Then it watches the ``(2 WATCH_RADIUS_CELLS + 1)^2`` cells of ``L_max``
+  around its own and its *partners* (parent and the pairs that started
+  connected) wherever they are. A state of another robot from outside the
+  watched area means that robot left it (a robot crossing into another cell
+  publishes that state on the cell it left too) or is a late start state:
+  the robot is forgotten, so nobody waits for it.
+- Lockstep waits for the partners and for the robots last seen in the 3x3
+  cells around its own: everything within ``L_max``. The two-cell margin of
+  the watched area keeps such a robot watched while either robot moves a
+  cell. A robot entering the 3x3 cells from outside is more than ``L_max``
+  away, where its state adds no row to the law, so when it is first taken
+  into account changes nothing.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterable
+
+from protocols.neighbour import Cell, NeighbourState, cell_of, cells_around
+
+WATCH_RADIUS_CELLS = 2  # watched: the 5x5 cells around the firmware's own
+NEAR_RADIUS_CELLS = 1  # waited for: the 3x3 cells (everything within L_max)
+HISTORY = 4  # states kept per robot (lockstep picks the one of the required exchange)
+
+
+class NeighbourTable:
+    """The neighbour states of one firmware.
+
+    Parameters
+    ----------
+    peers : iterable of int
+        Every other robot of the fleet.
+    cell_size_m : float
+        Side of the grid cells [m] (``L_max``).
+    """
+
+    def __init__(self, peers: Iterable[int], cell_size_m: float) -> None:
+        self.peers = frozenset(peers)
+        self.cell_size_m = float(cell_size_m)
+        self.partners: frozenset[int] = frozenset()
+        self.own_cell: Cell | None = None
+        self.watched_cells: frozenset[Cell] | None = None  # None: the whole fleet (the start)
+        self.dead: set[int] = set()
+        self._history: dict[int, deque[NeighbourState]] = {}
+        self._picked_for: int | None = None
+        self._picked: dict[int, NeighbourState] = {}
+
+    @property
+    def robots(self) -> list[int]:
+        """The robots whose states are held (watched and heard), sorted."""
+        return sorted(self._history)
+
+    def _cell(self, state: NeighbourState) -> Cell:
+        return cell_of(state.hx_m, state.hy_m, self.cell_size_m)
+
+    def store(self, states: Iterable[NeighbourState]) -> None:
+        """Take delivered states, in arrival order (see the rules above)."""
+        watched, partners = self.watched_cells, self.partners
+        for s in states:
+            j = s.robot_id
+            if j not in self.peers:
+                continue
+            if watched is not None and j not in partners and self._cell(s) not in watched:
+                self._history.pop(j, None)  # it left the watched area
+                continue
+            history = self._history.get(j)
+            if history is None:
+                history = self._history[j] = deque(maxlen=HISTORY)
+            history.append(s)
+
+    def watch(self, own_cell: Cell, partners: Iterable[int]) -> list[Cell]:
+        """This firmware is in ``own_cell`` now: the cells to watch; robots outside them are forgotten."""
+        self.own_cell = own_cell
+        self.partners = frozenset(partners)
+        cells = cells_around(own_cell, WATCH_RADIUS_CELLS)
+        self.watched_cells = frozenset(cells)
+        for j in [j for j, h in self._history.items()
+                  if j not in self.partners and self._cell(h[-1]) not in self.watched_cells]:
+            del self._history[j]
+        return cells
+
+    def awaited(self) -> list[int]:
+        """Lockstep: the live robots whose state of the required exchange a tick must hold."""
+        if self.watched_cells is None or self.own_cell is None:
+            return sorted(self.peers - self.dead)  # the start: the whole fleet
+        near = set(cells_around(self.own_cell, NEAR_RADIUS_CELLS))
+        wanted = {j for j, h in self._history.items() if self._cell(h[-1]) in near} | self.partners
+        return sorted(wanted - self.dead)
+
+    def missing(self, required_stamp_ns: int) -> list[int]:
+        """The awaited robots without a state stamped at or after ``required_stamp_ns`` yet."""
+        return [j for j in self.awaited()
+                if not any(s.stamp_ns >= required_stamp_ns for s in self._history.get(j, ()))]
+
+    def pick(self, required_stamp_ns: int) -> dict[int, NeighbourState]:
+        """Lockstep: each robot's latest state stamped at or before ``required_stamp_ns``.
+
+        Called once the awaited states are in (``missing`` is empty). The pick is
+        kept until the required exchange changes (once per exchange period).
+        """
+        if required_stamp_ns != self._picked_for:
+            table = {}
+            for j, h in self._history.items():
+                eligible = [s for s in h if s.stamp_ns <= required_stamp_ns]
+                if eligible:
+                    table[j] = eligible[-1]
+            self._picked_for, self._picked = required_stamp_ns, table
+        return self._picked
+
+    def picked_for(self, required_stamp_ns: int) -> bool:
+        """Whether the pick for ``required_stamp_ns`` is already made (no need to wait or poll)."""
+        return required_stamp_ns == self._picked_for
+
+    def latest(self) -> dict[int, NeighbourState]:
+        """Real time: each held robot's newest state."""
+        return {j: h[-1] for j, h in self._history.items() if h}
