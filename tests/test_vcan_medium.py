@@ -369,3 +369,22 @@ def test_a_client_can_join_a_busy_channel(open_client) -> None:
     finally:
         stop.set()
         thread.join(5)
+
+
+def test_send_batch_delivers_whole_and_in_order_and_corks_the_socketcand_socket(open_client) -> None:
+    from hil.canbus import send_batch
+
+    a, b = open_client(), open_client()
+    # send_batch corks python-can's own socket: it must still be where send_batch looks for it.
+    assert isinstance(getattr(a, "_SocketCanDaemonBus__socket", None), socket.socket)
+    for round_ in range(50):
+        batch = [msg(0x110, bytes([round_, k])) for k in range(4)]
+        send_batch(a, batch)
+        assert keys(recv_n(b, 4)) == keys(batch)
+    virtual = [can.Bus(interface="virtual", channel="batch"), can.Bus(interface="virtual", channel="batch")]
+    try:
+        send_batch(virtual[0], [msg(0x1, b"a"), msg(0x2, b"b")])  # not socketcand: frame by frame
+        assert keys(recv_n(virtual[1], 2)) == keys([msg(0x1, b"a"), msg(0x2, b"b")])
+    finally:
+        for bus in virtual:
+            bus.shutdown()
