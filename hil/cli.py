@@ -154,6 +154,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench_main(args.bench_args)
 
 
+def _bench_argv(argv: list[str]) -> list[str] | None:
+    """``bench``'s own options, untouched (argparse's REMAINDER drops a leading ``--option``)."""
+    return argv[1:] if argv[:1] == ["bench"] else None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="formation-sil", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -210,7 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    bench_args = _bench_argv(argv)
+    if bench_args is not None:  # formation-sil bench [--duration S] ...: all of it is tools.bench's
+        args = argparse.Namespace(func=_cmd_bench, bench_args=bench_args)
+    else:
+        args = build_parser().parse_args(argv)
     if getattr(args, "seeds", 1) < 1 or getattr(args, "jobs", 1) < 1:
         print("formation-sil: --seeds and --jobs must be at least 1", file=sys.stderr)
         return 2

@@ -45,3 +45,13 @@ def test_report_re_evaluates_a_run_directory(tmp_path, capsys) -> None:  # noqa:
     assert "(i) connectivity kept" in capsys.readouterr().out
     assert main(["report", str(tmp_path)]) == 2
     assert "not a run directory" in capsys.readouterr().err
+
+
+def test_bench_passes_its_options_through(monkeypatch) -> None:  # noqa: ANN001
+    seen: list[list[str]] = []
+    import tools.bench
+
+    monkeypatch.setattr(tools.bench, "main", lambda argv: seen.append(list(argv)) or 0)
+    assert main(["bench", "--duration", "5", "--breakdown-s", "1"]) == 0
+    assert main(["bench"]) == 0
+    assert seen == [["--duration", "5", "--breakdown-s", "1"], []]
