@@ -1,8 +1,8 @@
 """Benchmark of the rig: lockstep real-time factor with a per-tick breakdown.
 
-    python -m tools.bench_rig [--duration S] [--mode lockstep|realtime]
+    python -m tools.bench_rig [--duration S] [--mode lockstep|realtime] [--scenario FILE]
 
-Runs the default scenario as separate processes (medium, Zenoh router,
+Runs the default scenario (or ``--scenario``) as separate processes (medium, Zenoh router,
 plant, one firmware per robot) and, in the same invocation, in-process as
 the baseline, then prints ticks per second and real-time factors, and where
 a lockstep tick's wall time goes: the plant's physics and CAN sends, its
@@ -52,11 +52,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tools.bench_rig", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
+    parser.add_argument("--scenario", help="scenario TOML (default: the embedded default)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--floor-ticks", type=int, default=3000,
                         help="ticks of the CAN-path floor measured in the same run (0: skip)")
     args = parser.parse_args(argv)
-    scenario = load_scenario().with_overrides(duration_s=args.duration)
+    scenario = load_scenario(args.scenario).with_overrides(duration_s=args.duration)
     baseline = run_inprocess(scenario, progress=False)
     with tempfile.TemporaryDirectory(prefix="bench_rig_") as tmp:
         outcome = run_rig(scenario, args.mode, Path(tmp), progress=False)
