@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 
 from hil.metrics import SETTLE_S, TruthView, _wrap, frame_heading, pair_kinds  # noqa: E402
 from hil.scenario import Scenario  # noqa: E402
+from hil.timing import cpu_per_tick_us  # noqa: E402
 
 _SNAPSHOTS = 6
 
@@ -185,12 +186,7 @@ def write_timing_plot(timing: dict[str, Any], run_dir: Path) -> Path | None:
 
 
 def _cpu_bars(ax: Any, timing: dict[str, Any]) -> None:
-    plant = timing.get("plant") or {}
-    ticks = plant.get("ticks")
-    rows = [("CAN medium", (timing.get("medium") or {}).get("cpu_s")), ("plant", plant.get("cpu_s"))]
-    rows += [(f"robot {r['robot']}", r.get("cpu_s")) for r in timing.get("robots") or []]
-    rows.append(("launcher", (timing.get("launcher") or {}).get("cpu_s")))
-    known = [(label, cpu * 1e6 / ticks) for label, cpu in rows if cpu is not None and ticks]
+    known = cpu_per_tick_us(timing)
     if not known:
         ax.text(0.5, 0.5, "no CPU figures", ha="center", va="center", transform=ax.transAxes)
         ax.set_axis_off()

@@ -16,6 +16,7 @@ import numpy as np
 
 from hil.inprocess import RunRecord
 from hil.metrics import evaluate
+from hil.timing import cpu_per_tick_us
 
 _PACKAGES = ("formation-sil", "numpy", "scipy", "python-can", "cantools", "eclipse-zenoh",
              "pymavlink", "matplotlib")
@@ -171,6 +172,10 @@ def _timing_lines(timing: dict[str, Any]) -> list[str]:
     if plant:
         lines += ["", f"Plant: {plant.get('ticks')} ticks, {plant.get('late_ticks', 0)} late, missing commands "
                       f"{plant.get('missing_commands')}, watchdog trips {plant.get('watchdog_trips')}."]
+    cpu = cpu_per_tick_us(timing)
+    if cpu:
+        lines += ["", f"CPU per tick (all threads, while the rig ran): {sum(us for _, us in cpu):.0f} us in all; "
+                      + ", ".join(f"{label} {us:.0f}" for label, us in cpu) + "."]
     buses = timing.get("buses") or {}
     if buses:
         loads = ", ".join(f"{name} {100 * b['load_at_real_time']:.1f} %" for name, b in buses.items()

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DEFAULT_CAPACITY", "JitterRecorder", "LatencyStats", "TimingError", "period_jitter"]
+__all__ = ["DEFAULT_CAPACITY", "JitterRecorder", "LatencyStats", "TimingError", "cpu_per_tick_us", "period_jitter"]
 
 DEFAULT_CAPACITY = 1_000_000
 """Samples retained per recorder by default (8 MB of int64 when full)."""
@@ -226,3 +226,18 @@ class JitterRecorder:
     def summary(self) -> dict[str, Any]:
         """``{"lateness": {...}, "period_jitter": {...}}``, each as :meth:`LatencyStats.summary`."""
         return {"lateness": self.lateness.summary(), "period_jitter": self.period_jitter.summary()}
+
+
+def cpu_per_tick_us(timing: dict[str, Any]) -> list[tuple[str, float]]:
+    """``(process, CPU time per plant tick [us])`` of a rig run's processes, from the ``timing``
+    section of ``summary.json`` (each process's ``cpu_s`` while the rig ran, all its threads):
+    the CAN medium, the plant, every firmware, the launcher (its Zenoh and MAVLink routers).
+    Processes without a figure are left out; empty for an in-process run."""
+    plant = timing.get("plant") or {}
+    ticks = plant.get("ticks")
+    if not ticks:
+        return []
+    rows = [("CAN medium", (timing.get("medium") or {}).get("cpu_s")), ("plant", plant.get("cpu_s"))]
+    rows += [(f"firmware robot {r['robot']}", r.get("cpu_s")) for r in timing.get("robots") or []]
+    rows.append(("launcher (Zenoh + MAVLink routers)", (timing.get("launcher") or {}).get("cpu_s")))
+    return [(label, cpu * 1e6 / ticks) for label, cpu in rows if cpu is not None]

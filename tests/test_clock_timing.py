@@ -231,3 +231,13 @@ def test_timing_is_pure() -> None:
     imported |= {node.module.split(".")[0] for node in ast.walk(tree)
                  if isinstance(node, ast.ImportFrom) and node.module}
     assert imported <= {"__future__", "collections", "typing", "numpy"}, imported
+
+
+def test_cpu_per_tick_lists_the_processes_that_reported_a_figure() -> None:
+    from hil.timing import cpu_per_tick_us
+
+    timing = {"plant": {"ticks": 1000, "cpu_s": 0.8}, "medium": {"cpu_s": 0.5},
+              "robots": [{"robot": 0, "cpu_s": 0.4}, {"robot": 1}], "launcher": {"cpu_s": 0.1}}
+    assert cpu_per_tick_us(timing) == [("CAN medium", 500.0), ("plant", 800.0), ("firmware robot 0", 400.0),
+                                       ("launcher (Zenoh + MAVLink routers)", 100.0)]
+    assert cpu_per_tick_us({}) == [] and cpu_per_tick_us({"plant": {"ticks": 0}}) == []

@@ -26,6 +26,7 @@ from pathlib import Path
 from hil.inprocess import run_inprocess
 from hil.launcher import run_rig
 from hil.scenario import load_scenario
+from hil.timing import cpu_per_tick_us
 from tools.bench_vcan import lockstep_can_floor
 
 
@@ -33,12 +34,9 @@ def _mean(summary: dict | None) -> float:
     return float(summary["mean_us"]) if summary and summary.get("mean_us") is not None else float("nan")
 
 
-def _print_cpu(timing: dict, ticks: int, tick_us: float) -> None:
+def _print_cpu(timing: dict, tick_us: float) -> None:
     """CPU time per tick of every process while the rig ran: on 2 cores, what bounds the tick."""
-    rows = [("CAN medium", timing.get("medium", {}).get("cpu_s")), ("plant", timing["plant"].get("cpu_s"))]
-    rows += [(f"firmware robot {r['robot']}", r.get("cpu_s")) for r in timing["robots"]]
-    rows.append(("launcher (Zenoh + MAVLink routers)", timing.get("launcher", {}).get("cpu_s")))
-    known = [(label, cpu * 1e6 / ticks) for label, cpu in rows if cpu is not None]
+    known = cpu_per_tick_us(timing)
     if not known:
         return
     total = sum(us for _, us in known)
@@ -90,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"    {label:32s} {sum(values) / n:7.0f} us mean per robot (max {max(values):.0f})")
         latency = [_mean(s) for s in plant["sync_to_command_us"]]
         print(f"  SYNC sent -> command back, per robot: {', '.join(f'{v:.0f}' for v in latency)} us")
-    _print_cpu(timing, ticks, rig_tick_us)
+    _print_cpu(timing, rig_tick_us)
     if args.mode == "lockstep" and args.floor_ticks > 0:
         floor = lockstep_can_floor(args.floor_ticks, scenario.robot_count)
         print(f"\nfloor, the same lockstep CAN path alone (medium + stock python-can clients, 4 frames per "

@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import resource
 import select
-import signal
 import statistics
 import subprocess
 import sys
@@ -33,16 +31,12 @@ import time
 from firmware_py.neighbour_link import NeighbourLink, wait_ready
 from hil.zenoh_setup import ZenohRouter, open_client
 from protocols.neighbour import NeighbourState, cells_around
+from tools.children import end_children, process_cpu_s, start_robot_processes
 
 CELL_M = 2.0
 EXCHANGE_S = 0.02  # 50 Hz, the rig's default exchange rate
 SETTLE_S = 0.5  # after narrowing, before counting
 CHILD_TIMEOUT_S = 300.0
-
-
-def _cpu_s() -> float:
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
 
 
 def _state(robot_id: int, tick: int, spacing_m: float) -> NeighbourState:
@@ -72,9 +66,9 @@ def _robot(port: int, robot_id: int, robots: int, seconds: float, spacing_m: flo
                 partners = [j for j in (robot_id - 1, robot_id + 1) if 0 <= j < robots]
                 link.watch_area(cells_around(link.cell, 2), partners)
                 _publish_for(link, robot_id, spacing_m, SETTLE_S, 10_000)
-            cpu0 = _cpu_s()
+            cpu0 = process_cpu_s()
             exchanges, received = _publish_for(link, robot_id, spacing_m, seconds, 20_000 if spatial else 0)
-            results.append((received / exchanges, (_cpu_s() - cpu0) / exchanges))
+            results.append((received / exchanges, (process_cpu_s() - cpu0) / exchanges))
         (fleet_rx, fleet_cpu), (spatial_rx, spatial_cpu) = results
         print(f"result {fleet_rx:.3f} {fleet_cpu:.9f} {spatial_rx:.3f} {spatial_cpu:.9f}", flush=True)
         sys.stdin.read()  # linger until the parent is done, so nobody loses a state to a closed session
@@ -84,11 +78,8 @@ def _run_fleet(robots: int, seconds: float, spacing_m: float) -> list[tuple[floa
     procs: list[subprocess.Popen[str]] = []
     with ZenohRouter() as router:
         try:
-            for robot_id in range(robots):
-                procs.append(subprocess.Popen(
-                    [sys.executable, "-m", "tools.bench_scale", "--child", "--port", str(router.port),
-                     "--robot-id", str(robot_id), "--robots", str(robots), "--seconds", str(seconds),
-                     "--spacing", str(spacing_m)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True))
+            procs += start_robot_processes("tools.bench_scale", robots, router.port,
+                                           ["--seconds", str(seconds), "--spacing", str(spacing_m)])
             wait_ready(router.session, range(robots), 120.0)
             results = []
             deadline = time.monotonic() + CHILD_TIMEOUT_S
@@ -106,13 +97,7 @@ def _run_fleet(robots: int, seconds: float, spacing_m: float) -> list[tuple[floa
             for proc in procs:
                 proc.wait(30.0)
         finally:
-            for proc in procs:
-                if proc.poll() is None:
-                    os.kill(proc.pid, signal.SIGKILL)
-                    proc.wait()
-                for stream in (proc.stdin, proc.stdout):
-                    if stream is not None:
-                        stream.close()
+            end_children(procs)
     return results
 
 

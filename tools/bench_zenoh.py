@@ -22,9 +22,7 @@ from __future__ import annotations
 import argparse
 import collections
 import os
-import resource
 import select
-import signal
 import statistics
 import subprocess
 import sys
@@ -35,14 +33,10 @@ import zenoh
 from firmware_py.neighbour_link import NeighbourLink, announce_ready, wait_ready
 from hil.zenoh_setup import ZenohRouter, open_client
 from protocols.neighbour import NeighbourState, liveliness_key, pack_state, state_key, state_key_all
+from tools.children import end_children, process_cpu_s, start_robot_processes
 
 WAIT_S = 10.0
 CHILD_TIMEOUT_S = 300.0
-
-
-def _cpu_s() -> float:
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
 
 
 def _state(robot_id: int, tick: int) -> NeighbourState:
@@ -65,7 +59,7 @@ def _robot_link(port: int, robot_id: int, robots: int, ticks: int, warmup: int) 
         start_s = cpu0_s = 0.0
         for tick in range(warmup + ticks):
             if tick == warmup:
-                start_s, cpu0_s = time.perf_counter(), _cpu_s()
+                start_s, cpu0_s = time.perf_counter(), process_cpu_s()
             link.publish(_state(robot_id, tick))
             while held[tick] < robots - 1:
                 states = link.wait(WAIT_S)
@@ -73,7 +67,7 @@ def _robot_link(port: int, robot_id: int, robots: int, ticks: int, warmup: int) 
                     raise TimeoutError(f"robot {robot_id}: tick {tick} incomplete after {WAIT_S} s")
                 held.update(s.tick for s in states)
             del held[tick]
-        _report_and_linger(ticks / (time.perf_counter() - start_s), (_cpu_s() - cpu0_s) / ticks)
+        _report_and_linger(ticks / (time.perf_counter() - start_s), (process_cpu_s() - cpu0_s) / ticks)
 
 
 def _robot_raw(port: int, robot_id: int, robots: int, ticks: int, warmup: int) -> None:
@@ -89,7 +83,7 @@ def _robot_raw(port: int, robot_id: int, robots: int, ticks: int, warmup: int) -
         start_s = cpu0_s = 0.0
         for tick in range(warmup + ticks):
             if tick == warmup:
-                start_s, cpu0_s = time.perf_counter(), _cpu_s()
+                start_s, cpu0_s = time.perf_counter(), process_cpu_s()
             payload[4:8] = tick.to_bytes(4, "little")
             publisher.put(bytes(payload))
             while held[tick] < robots - 1:
@@ -97,7 +91,7 @@ def _robot_raw(port: int, robot_id: int, robots: int, ticks: int, warmup: int) -
                 if str(sample.key_expr) != own:
                     held[int.from_bytes(sample.payload.to_bytes()[4:8], "little")] += 1
             del held[tick]
-        _report_and_linger(ticks / (time.perf_counter() - start_s), (_cpu_s() - cpu0_s) / ticks)
+        _report_and_linger(ticks / (time.perf_counter() - start_s), (process_cpu_s() - cpu0_s) / ticks)
         for entity in (ready, alive, subscriber, publisher):
             entity.undeclare()
 
@@ -106,14 +100,10 @@ def _run(robots: int, ticks: int, warmup: int, mode: str) -> int:
     procs: list[subprocess.Popen[str]] = []
     with ZenohRouter() as router:
         try:
-            for robot_id in range(robots):
-                procs.append(subprocess.Popen(
-                    [sys.executable, "-m", "tools.bench_zenoh", "--child", "--port", str(router.port),
-                     "--robot-id", str(robot_id), "--robots", str(robots), "--ticks", str(ticks),
-                     "--warmup", str(warmup), "--mode", mode],
-                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True))
+            procs += start_robot_processes("tools.bench_zenoh", robots, router.port,
+                                           ["--ticks", str(ticks), "--warmup", str(warmup), "--mode", mode])
             wait_ready(router.session, range(robots), 60.0)
-            start_s, cpu0_s = time.perf_counter(), _cpu_s()
+            start_s, cpu0_s = time.perf_counter(), process_cpu_s()
             results = []
             deadline_s = start_s + CHILD_TIMEOUT_S
             for proc in procs:
@@ -125,19 +115,13 @@ def _run(robots: int, ticks: int, warmup: int, mode: str) -> int:
                     print(f"robot process {proc.pid} failed or timed out (exit {proc.poll()})", file=sys.stderr)
                     return 1
                 results.append((float(line[1]), float(line[2])))
-            wall_s, router_cpu_s = time.perf_counter() - start_s, _cpu_s() - cpu0_s
+            wall_s, router_cpu_s = time.perf_counter() - start_s, process_cpu_s() - cpu0_s
             for proc in procs:
                 assert proc.stdin is not None
                 proc.stdin.close()
             codes = [proc.wait(CHILD_TIMEOUT_S) for proc in procs]
         finally:
-            for proc in procs:
-                if proc.poll() is None:
-                    os.kill(proc.pid, signal.SIGKILL)
-                    proc.wait()
-                for stream in (proc.stdin, proc.stdout):
-                    if stream is not None:
-                        stream.close()
+            end_children(procs)
     rates = [rate for rate, _ in results]
     cpu_us = [cpu * 1e6 for _, cpu in results]
     print(f"zenoh lockstep exchange, mode {mode}: {robots} robot processes, one router in this process, "
