@@ -17,6 +17,7 @@ from pathlib import Path
 
 import can
 import pytest
+from can_helpers import recv_n
 
 from hil.busload import can_frame_bits
 from hil.canbus import quiet_socketcand_client_logs
@@ -71,15 +72,6 @@ def ready_port(proc: subprocess.Popen) -> int:
     match = re.fullmatch(rf"{READY_PREFIX} port=(\d+)\n", line.decode())
     assert match, line
     return int(match.group(1))
-
-
-def recv_n(bus: can.BusABC, n: int) -> list[can.Message]:
-    deadline, out = time.monotonic() + WAIT_S, []
-    while len(out) < n and (remaining := deadline - time.monotonic()) > 0:
-        message = bus.recv(timeout=min(remaining, 1.0))
-        if message is not None:
-            out.append(message)
-    return out
 
 
 def frame(message) -> can.Message:  # noqa: ANN001 - any typed robot bus message

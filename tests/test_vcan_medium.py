@@ -19,6 +19,7 @@ from pathlib import Path
 
 import can
 import pytest
+from can_helpers import recv_n
 
 from hil.busload import can_frame_bits
 from hil.canbus import BusConfig, BusConfigError, open_bus, quiet_socketcand_client_logs, vcan_available
@@ -37,21 +38,6 @@ class MediumProcess:
     stats_path = property(lambda self: self.files / "stats.json")
     ready_path = property(lambda self: self.files / "ready")
     stderr_path = property(lambda self: self.files / "medium.stderr")
-
-
-@pytest.fixture
-def started_processes():
-    """Processes a test starts; the test fails if one is still alive at the end."""
-    procs: list[subprocess.Popen] = []
-    yield procs
-    alive = [p for p in procs if p.poll() is None]
-    for p in alive:
-        os.kill(p.pid, signal.SIGKILL)
-        p.wait(WAIT_S)
-    for p in procs:
-        p.stdout and p.stdout.close()
-    if alive:
-        pytest.fail(f"processes left running (killed): {[p.pid for p in alive]}")
 
 
 def spawn_medium(tmp_path: Path, procs: list, *args: str) -> subprocess.Popen:
@@ -113,15 +99,6 @@ def open_client(medium: MediumProcess):
     yield open_
     for bus in buses:
         bus.shutdown()
-
-
-def recv_n(bus: can.BusABC, n: int, timeout_s: float = WAIT_S) -> list[can.Message]:
-    deadline, out = time.monotonic() + timeout_s, []
-    while len(out) < n and (remaining := deadline - time.monotonic()) > 0:
-        msg = bus.recv(timeout=min(remaining, 1.0))
-        if msg is not None:
-            out.append(msg)
-    return out
 
 
 def msg(arbitration_id: int, data: bytes = b"", extended: bool = False) -> can.Message:

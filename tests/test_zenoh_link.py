@@ -6,7 +6,6 @@ import contextlib
 import json
 import os
 import random
-import signal
 import struct
 import subprocess
 import sys
@@ -231,24 +230,11 @@ with open_client(int(sys.argv[1])) as session, NeighbourLink(session, 9, reliabl
 """
 
 
-@pytest.fixture
-def child_processes():
-    """Processes a test starts; the test fails if one is left alive (it is then killed by pid)."""
-    procs: list[subprocess.Popen] = []
-    yield procs
-    alive = [p for p in procs if p.poll() is None]
-    for p in alive:
-        os.kill(p.pid, signal.SIGKILL)
-        p.wait(WAIT_S)
-    if alive:
-        pytest.fail(f"child processes left running (killed): {[p.pid for p in alive]}")
-
-
-def test_states_cross_processes(router, client, child_processes):
+def test_states_cross_processes(router, client, started_processes):
     count = 500
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(router.port), str(count)], cwd=REPO,
                              stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    child_processes.append(child)
+    started_processes.append(child)
     session = client()
     with NeighbourLink(session, 0, reliable=True) as link:
         link.announce_ready((0, 9), WAIT_S)
