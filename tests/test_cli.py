@@ -55,3 +55,16 @@ def test_bench_passes_its_options_through(monkeypatch) -> None:  # noqa: ANN001
     assert main(["bench", "--duration", "5", "--breakdown-s", "1"]) == 0
     assert main(["bench"]) == 0
     assert seen == [["--duration", "5", "--breakdown-s", "1"], []]
+
+
+def test_bench_prints_every_figure_and_restores_the_firmware_step(capsys) -> None:  # noqa: ANN001
+    import tools.bench
+    from firmware_py.firmware import FirmwareCore
+
+    step = FirmwareCore.step
+    assert tools.bench.main(["--duration", "0.4", "--breakdown-s", "0.2"]) == 0
+    out = capsys.readouterr().out
+    for line in ("firmware step time", "per-tick breakdown", "in-process real-time factor",
+                 "ceiling, the same run with firmware steps that cost nothing"):
+        assert line in out
+    assert FirmwareCore.step is step  # the instrumented and the free runs put the real step back

@@ -2,13 +2,15 @@
 
     python -m tools.bench [--duration S] [--scenario FILE]
 
-Prints (1) the time of one firmware step per controller kind, measured on
-cores that have run the scenario's first seconds (so the state is a real
-one), (2) a per-tick breakdown of an instrumented in-process run (plant,
-CAN frames through codec and driver emulation, control), and (3) the
-real-time factor of a clean, uninstrumented in-process run of the whole
-scenario. Figures are wall-clock on this machine; compare ratios within
-one run, not across machines.
+Prints (1) the time of one firmware step per controller kind, (2) a
+per-tick breakdown of an instrumented in-process run (plant, CAN frames
+through codec and driver emulation, control), (3) the real-time factor of
+a clean, uninstrumented in-process run of the whole scenario, and (4) the
+ceiling: the same run with every firmware step replaced by one that costs
+nothing (zero volts at once), i.e. the factor that no speed-up of the
+control law could exceed with this plant, CAN path and loop. Figures are
+wall-clock on this machine; compare ratios within one run, not across
+machines.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from typing import Any
 
 from firmware_py.can_frames import FirmwareFrames
 from firmware_py.controllers import ControllerKind
-from firmware_py.firmware import FirmwareCore
+from firmware_py.firmware import FirmwareCore, FirmwareOutput
 from hil.inprocess import run_inprocess
 from hil.scenario import Scenario, load_scenario
 from plant.driver import DriverPair
@@ -60,6 +62,19 @@ def _instrument(totals: dict[str, float]) -> Callable[[], None]:
             setattr(cls, name, original)
 
     return restore
+
+
+_FREE_OUTPUT = FirmwareOutput(0.0, 0.0, False, False)
+
+
+def run_without_control(scenario: Scenario) -> float:
+    """Wall seconds of an in-process run whose firmware steps cost nothing (the ceiling)."""
+    original = FirmwareCore.step
+    FirmwareCore.step = lambda *_args, **_kwargs: _FREE_OUTPUT  # type: ignore[method-assign]
+    try:
+        return run_inprocess(scenario, progress=False).wall_s
+    finally:
+        FirmwareCore.step = original  # type: ignore[method-assign]
 
 
 def controller_step_us(scenario: Scenario, kind: ControllerKind, calls: int = 3000) -> tuple[float, float]:
@@ -126,6 +141,10 @@ def main(argv: list[str] | None = None) -> int:
     rtf = scenario.duration_s / record.wall_s
     print(f"\nin-process real-time factor: {rtf:.2f}x ({scenario.duration_s:.0f} s simulated in "
           f"{record.wall_s:.2f} s wall, {record.wall_s / scenario.ticks * 1e6:.0f} us per tick)")
+    free_wall = run_without_control(scenario)
+    print(f"ceiling, the same run with firmware steps that cost nothing: {scenario.duration_s / free_wall:.2f}x "
+          f"({free_wall / scenario.ticks * 1e6:.0f} us per tick for plant, CAN frames, loop and exchange; "
+          f"target {TARGET_FACTOR:.0f}x)")
     return 0
 
 
