@@ -1,6 +1,7 @@
 """A robot's MAVLink side in the firmware process: the vehicle logic wired to its UDP port and core.
 
-``GroundLink.service(t_s)`` runs once per control tick and never blocks:
+``GroundLink.service(t_s)`` runs at up to 100 Hz of simulated time, after the
+tick's voltage frame went out, and never blocks:
 take the datagrams that arrived (non-blocking), let ``MavlinkVehicle``
 answer them, turn its accepted actions into firmware commands (arm,
 hold/formation/guided, gains, missions), then send the telemetry due in

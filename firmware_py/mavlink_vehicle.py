@@ -20,19 +20,19 @@ armed, ``AUTO_ENABLED`` in FORMATION and ``GUIDED_ENABLED`` in GUIDED;
 ``custom_mode`` is the :class:`Mode` number:
 
 ====  ===========  ==========================================================
- 0    HOLD         stop (zero wheel speeds)
- 1    FORMATION    the formation law; for the leader AUTO: its path, or the
+ 4    HOLD         stop (zero wheel speeds)
+10    FORMATION    the formation law; for the leader AUTO: its path, or the
                    uploaded mission when there is one
- 2    GUIDED       leader only: drive to the last guided target
+15    GUIDED       leader only: drive to the last guided target
 ====  ===========  ==========================================================
 
+The numbers are ArduRover's (HOLD, AUTO, GUIDED), so MAVProxy shows and
+sets them by name (``mode HOLD``, ``mode AUTO``, ``mode GUIDED``).
 The vehicle starts **armed in FORMATION** (the rig starts running); a ground
 station disarms it or sets HOLD to stop it. Setting a mode is done with
 ``MAV_CMD_DO_SET_MODE`` (param1 must carry ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED``,
 param2 is the number above) or the legacy SET_MODE message (answered, like
 ArduPilot does, with a COMMAND_ACK whose ``command`` is 11, SET_MODE's id).
-Note that MAVProxy shows custom modes of a ground rover with ArduRover's names
-(0 MANUAL, 1 ACRO, 2 LEARNING): use the numbers, ``mode 1``.
 
 Frames
 ------

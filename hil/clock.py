@@ -1,9 +1,11 @@
-"""The one place that reads the clock, and fixed-rate loops on absolute deadlines.
+"""Monotonic time, sleeping to absolute deadlines, and fixed-rate loops.
 
-Everything else receives time as an argument (house style 2): pure code gets
-``t``/``dt``; process layers get their time from :func:`monotonic_ns` or from
-the ``wake_ns`` that :class:`PeriodicLoop` hands them. Never ``time.time()``
-for intervals, never ``sleep(period)`` in a loop.
+Pure code never reads the clock (house style 2): it receives ``t``/``dt``.
+The process layers time their loops with :func:`monotonic_ns` or the
+``wake_ns`` that :class:`PeriodicLoop` hands them (their time-outs read
+``time.monotonic()`` directly). Never ``time.time()`` for intervals, never
+``sleep(period)`` in a loop; the wall clock is read only for MAVLink
+signing timestamps (:func:`mavlink_signing_epoch_10us`).
 
 - :func:`monotonic_ns`: ``time.monotonic_ns()`` (CLOCK_MONOTONIC on Linux).
 - :func:`sleep_until_ns`: sleep until an absolute monotonic deadline.

@@ -9,14 +9,16 @@ naming the key, its unit and its range, before anything runs. The parsed
 
 from __future__ import annotations
 
+import difflib
 import math
+import numbers
+import tomllib
 from dataclasses import dataclass, fields, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import tomli_w
-import tomllib
 
 from firmware_py.barrier import DistanceBounds
 from firmware_py.controllers import ControllerKind
@@ -41,9 +43,19 @@ class _Key:
     length: int = 0  # > 0: a list of that many floats
 
 
+def _bounds_text(key: _Key) -> str:
+    """``"[low, high] unit"``, or ``""`` when the key has no range."""
+    if key.low is None and key.high is None:
+        return ""
+    low = "-inf" if key.low is None else key.low
+    high = "inf" if key.high is None else key.high
+    return f"[{low}, {high}] {key.unit}".strip()
+
+
 def _check(path: str, value: Any, key: _Key) -> Any:
     where = f"scenario key '{path}'"
-    rng = f"[{key.low}, {key.high}] {key.unit}".strip()
+    bounds = _bounds_text(key)
+    rng = f" in range {bounds}" if bounds else (f" ({key.unit})" if key.unit else "")
     if key.choices:
         if value not in key.choices:
             raise ScenarioError(f"{where} must be one of {', '.join(key.choices)}; got {value!r}")
@@ -51,13 +63,12 @@ def _check(path: str, value: Any, key: _Key) -> Any:
     if key.length:
         if not (isinstance(value, list) and len(value) == key.length
                 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
-            raise ScenarioError(f"{where} must be a list of {key.length} numbers in {key.unit}; "
-                                f"got {value!r}")
+            raise ScenarioError(f"{where} must be a list of {key.length} numbers{rng}; got {value!r}")
         values = [float(v) for v in value]
         for v in values:
             if not math.isfinite(v) or (key.low is not None and v < key.low) or (
                     key.high is not None and v > key.high):
-                raise ScenarioError(f"{where} entries must be finite, in range {rng}; got {value!r}")
+                raise ScenarioError(f"{where} entries must be finite numbers{rng}; got {value!r}")
         return tuple(values)
     if key.kind is bool:
         if not isinstance(value, bool):
@@ -65,27 +76,39 @@ def _check(path: str, value: Any, key: _Key) -> Any:
         return value
     if key.kind is str:
         if not isinstance(value, str) or not value:
-            raise ScenarioError(f"{where} must be a non-empty string; got {value!r}")
+            raise ScenarioError(f"{where} must be a non-empty string{': ' + key.unit if key.unit else ''}; "
+                                f"got {value!r}")
         return value
+    what = "an integer" if key.kind is int else "a number"
     if isinstance(value, bool) or not isinstance(value, (int, float)) or (
             key.kind is int and not isinstance(value, int)):
-        raise ScenarioError(f"{where} must be {'an integer' if key.kind is int else 'a number'} "
-                            f"in {key.unit}, range {rng}; got {value!r}")
+        raise ScenarioError(f"{where} must be {what}{rng}; got {value!r}")
     if not math.isfinite(value) or (key.low is not None and value < key.low) or (
             key.high is not None and value > key.high):
-        raise ScenarioError(f"{where} = {value!r} is out of range {rng}")
+        raise ScenarioError(f"{where} = {value!r} is out of range {bounds}" if bounds
+                            else f"{where} must be a finite number{rng}; got {value!r}")
     return key.kind(value)
 
 
 def _table(raw: dict[str, Any], section: str, spec: dict[str, _Key],
-           defaults: dict[str, Any]) -> dict[str, Any]:
-    """Validate one TOML table against ``spec``; missing keys take ``defaults``."""
+           defaults: dict[str, Any], sections: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Validate one TOML table against ``spec``; missing keys take ``defaults``.
+
+    ``section`` is ``""`` for the top level, whose known ``sections`` (as
+    written in TOML, ``"[geometry]"``) are listed with the keys when a key
+    is unknown.
+    """
     if not isinstance(raw, dict):
         raise ScenarioError(f"scenario key '{section}' must be a table")
     unknown = sorted(set(raw) - set(spec))
     if unknown:
-        raise ScenarioError(f"unknown scenario key '{section}.{unknown[0]}' (known keys: "
-                            f"{', '.join(sorted(spec))})")
+        name = f"{section}.{unknown[0]}" if section else unknown[0]
+        known = f"known keys: {', '.join(sorted(spec))}"
+        if sections:
+            known += f"; known sections: {', '.join(sections)}"
+        close = difflib.get_close_matches(unknown[0], [*spec, *(s.strip("[]") for s in sections)], n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        raise ScenarioError(f"unknown scenario key '{name}' ({known}){hint}")
     out: dict[str, Any] = {}
     for name, key in spec.items():
         path = f"{section}.{name}" if section else name
@@ -94,13 +117,16 @@ def _table(raw: dict[str, Any], section: str, spec: dict[str, _Key],
         elif name in defaults:
             out[name] = defaults[name]
         else:
-            raise ScenarioError(f"missing scenario key '{path}' ({key.unit})")
+            raise ScenarioError(f"missing scenario key '{path}'" + (f" ({key.unit})" if key.unit else ""))
     return out
 
 
+SEED_RANGE = (0, 2**32 - 1)
+"""The seeds a scenario accepts (inclusive): key ``seed``, ``check_seed``."""
+
 _TOP = {
     "name": _Key("", kind=str),
-    "seed": _Key("", 0, 2**32 - 1, kind=int),
+    "seed": _Key("", SEED_RANGE[0], SEED_RANGE[1], kind=int),
     "duration_s": _Key("s", 0.1, 3600.0),
     "control_rate_hz": _Key("Hz", 10.0, 5000.0),
     "exchange_rate_hz": _Key("Hz", 1.0, 5000.0),
@@ -215,6 +241,25 @@ _FOLLOWER = {
 }
 
 _DEFAULT_GAINS = DscGains()
+_SECTIONS = ("[geometry]", "[robot]", "[uncertainty]", "[disturbance]", "[gains]", "[firmware]",
+             "[baseline]", "[leader_path]", "[leader]", "[mavlink]", "[[followers]]")
+
+
+def check_seed(seed: object, what: str = "scenario key 'seed'") -> int:
+    """``seed`` as an int, if it is an integer in ``SEED_RANGE``.
+
+    ``what`` names the value in the message (the CLI passes ``"--seed"`` or
+    ``"--start-seed"``).
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``what`` and the range, for a non-integer or out-of-range seed.
+    """
+    low, high = SEED_RANGE
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not low <= int(seed) <= high:
+        raise ScenarioError(f"{what} must be an integer in range [{low}, {high}]; got {seed!r}")
+    return int(seed)
 
 
 @dataclass(frozen=True)
@@ -317,8 +362,28 @@ class Scenario:
         return tomli_w.dumps(_as_raw(self))
 
     def with_overrides(self, **changes: Any) -> Scenario:
-        """A copy with top-level fields replaced (e.g. ``seed``, ``controller``)."""
-        return replace(self, **changes)
+        """A copy with fields replaced (e.g. ``seed``, ``controller``), validated again.
+
+        ``seed`` must be in ``SEED_RANGE``; ``duration_s`` and the rates in
+        their scenario-key ranges; ``controller`` a ``ControllerKind`` or
+        its name.
+
+        Raises
+        ------
+        ScenarioError
+            Naming the key (and, for the seed, ``--seed``) and its range.
+        """
+        if "seed" in changes:
+            changes["seed"] = check_seed(changes["seed"], "seed (--seed, scenario key 'seed')")
+        for name in ("duration_s", "control_rate_hz", "exchange_rate_hz", "bearing_frame"):
+            if name in changes:
+                changes[name] = _check(name, changes[name], _TOP[name])
+        if "controller" in changes and not isinstance(changes["controller"], ControllerKind):
+            changes["controller"] = ControllerKind(_check("controller", changes["controller"],
+                                                          _TOP["controller"]))
+        scenario = replace(self, **changes)
+        _check_consistency(scenario)
+        return scenario
 
 
 def _as_raw(s: Scenario) -> dict[str, Any]:
@@ -373,10 +438,9 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from exc
-    sections = {"geometry", "robot", "uncertainty", "disturbance", "gains", "firmware", "baseline",
-                "leader_path", "leader", "followers", "mavlink"}
+    sections = {s.strip("[]") for s in _SECTIONS}
     top = _table({k: v for k, v in raw.items() if k not in sections}, "", _TOP,
-                 {"exchange_rate_hz": 50.0, "controller": "fuzzy_dsc", "bearing_frame": "world"})
+                 {"exchange_rate_hz": 50.0, "controller": "fuzzy_dsc", "bearing_frame": "world"}, _SECTIONS)
     geo = _table(raw.get("geometry", {}), "geometry", _GEOMETRY, {"connectivity_margin_m": 0.1})
     rob = _table(raw.get("robot", {}), "robot", _ROBOT, {})
     unc = _table(raw.get("uncertainty", {}), "uncertainty", _UNCERTAINTY, {"parameter_spread": 0.3})
@@ -407,6 +471,14 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
         FollowerSpec(index=i, **_table(f, f"followers[{i - 1}]", _FOLLOWER, {}))
         for i, f in enumerate(followers_raw, start=1)
     )
+    if not geo["L_min_m"] < geo["L_p_m"] < geo["L_max_m"]:
+        raise ScenarioError("scenario keys must satisfy geometry.L_min_m < geometry.L_p_m < "
+                            f"geometry.L_max_m [m]; got L_min_m = {geo['L_min_m']}, L_p_m = "
+                            f"{geo['L_p_m']}, L_max_m = {geo['L_max_m']}")
+    if not 2.0 * geo["connectivity_margin_m"] < geo["L_max_m"] - geo["L_min_m"]:
+        raise ScenarioError("scenario key 'geometry.connectivity_margin_m' must be below "
+                            "(geometry.L_max_m - geometry.L_min_m) / 2 = "
+                            f"{(geo['L_max_m'] - geo['L_min_m']) / 2:g} m; got {geo['connectivity_margin_m']}")
     try:
         bounds = DistanceBounds(geo["L_min_m"], geo["L_max_m"], geo["L_p_m"], geo["connectivity_margin_m"])
         path = CirclePath(path_raw["centre_m"][0], path_raw["centre_m"][1], path_raw["radius_m"],
@@ -458,7 +530,6 @@ def _check_consistency(s: Scenario) -> None:
         raise ScenarioError("scenario key 'control_rate_hz' must give a whole number of ns per tick")
     if s.robot_count > 255:
         raise ScenarioError("at most 254 followers")
-    points = s.initial_points()
     for f in s.followers:
         # Parents must form a tree rooted at the leader.
         seen, node = {f.index}, f.parent
@@ -476,16 +547,36 @@ def _check_consistency(s: Scenario) -> None:
             raise ScenarioError(f"follower {f.index}: desired distance {target.l_d_m:.3f} m to its "
                                 f"parent is outside (L_min, L_max) = ({s.bounds.l_min_m}, "
                                 f"{s.bounds.l_max_m}) m (Assumption 2.3)")
-        (ax, ay), (bx, by) = points[f.index], points[f.parent]
-        l0 = math.hypot(ax - bx, ay - by)
-        if not s.bounds.l_min_m < l0 < s.bounds.l_max_m:
+    # Objectives are judged on the offset points h (hil.metrics): no pair may start in collision.
+    points = s.initial_points()
+    for j in range(1, s.robot_count):
+        for i in range(j):
+            l0 = math.dist(points[i], points[j])
+            if l0 <= s.bounds.l_min_m:
+                raise ScenarioError(f"{_robot_name(j)} and {_robot_name(i)} start {l0:.2f} m apart "
+                                    f"(offset points h), at or below geometry.L_min_m = "
+                                    f"{s.bounds.l_min_m} m; move an initial_pose")
+    for f in s.followers:
+        l0 = math.dist(points[f.index], points[f.parent])
+        if not l0 < s.bounds.l_max_m:
             raise ScenarioError(f"follower {f.index}: starts {l0:.3f} m from its parent, outside "
                                 f"(L_min, L_max) = ({s.bounds.l_min_m}, {s.bounds.l_max_m}) m; a "
                                 "formation edge must start connected")
 
 
+def _robot_name(index: int) -> str:
+    """How messages name robot ``index``: ``"the leader (robot 0)"``, ``"followers[2] (robot 3)"``."""
+    return "the leader (robot 0)" if index == 0 else f"followers[{index - 1}] (robot {index})"
+
+
 def load_scenario(path: str | Path | None = None) -> Scenario:
-    """Load a scenario file, or the embedded default when ``path`` is None."""
+    """Load a scenario file, or the embedded default when ``path`` is None.
+
+    Raises
+    ------
+    ScenarioError
+        If the file cannot be read or is not UTF-8 text, or as ``parse_scenario``.
+    """
     if path is None:
         text = resources.files("hil").joinpath("scenarios/default.toml").read_text(encoding="utf-8")
         return parse_scenario(text, "default scenario")
@@ -494,4 +585,7 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(f"cannot read scenario file {path}: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"cannot read scenario file {path}: not UTF-8 text "
+                            f"(byte {exc.start} is 0x{exc.object[exc.start]:02x})") from exc
     return parse_scenario(text, str(path))

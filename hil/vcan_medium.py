@@ -600,7 +600,7 @@ class VcanMedium:
                 client.close()
             try:
                 await asyncio.wait_for(self._all_gone.wait(), _CLOSE_GRACE_S)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 for client in list(self._clients):
                     client.abort()
         await self._server.wait_closed()

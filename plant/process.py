@@ -6,7 +6,7 @@
 Lockstep (clock master): at tick k, for every robot, send its two wheel
 feedback frames (and, every 20 ms of simulated time, its driver status),
 then SYNC(k); wait for every live robot's voltage command of tick k (a
-robot silent for ``--command-timeout`` is marked dead and its driver's
+robot silent for 2 s of wall time is marked dead and its driver's
 watchdog takes over); integrate to k+1. Real time: the same per tick, on
 absolute deadlines of the monotonic clock, applying whatever command
 arrived last. Writes ``truth.csv`` and ``timing/plant.json``; prints
@@ -38,6 +38,7 @@ from protocols.can_codec import RobotCanCodec, Sync, wrap_uint32
 STATUS_PERIOD_S = 0.02  # driver heartbeat at 50 Hz of simulated time (well inside the 50 ms watchdog)
 PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
 READY_TIMEOUT_S = 60.0
+COMMAND_TIMEOUT_S = 2.0  # lockstep: a robot silent this long (wall time) is marked dead
 
 
 class PlantRig:
@@ -220,7 +221,7 @@ def _drain_commands(bus: can.BusABC, drivers: DriverPair, cmd_id: int, now_ns: i
 def main(argv: list[str] | None = None) -> int:
     StopRequest.install()
     args = parse_rig_args(argv, "python -m plant.process", needs_robot=False)
-    return run(args, command_timeout_s=2.0)
+    return run(args, command_timeout_s=COMMAND_TIMEOUT_S)
 
 
 if __name__ == "__main__":

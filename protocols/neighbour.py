@@ -8,8 +8,9 @@ and to its fixed partners wherever they are (:func:`robot_states_key`)
 rather than to the fleet (:func:`state_key_all`): Zenoh then delivers
 neighbours' states only. Presence is a liveliness token on
 :func:`liveliness_key`; the lockstep start-up barrier uses
-:func:`ready_key`; the plant's ground truth (for the recorder only) goes
-on :func:`truth_key`. No process spells a key expression itself.
+:func:`ready_key`. The plant's ground truth goes to ``truth.csv``, not
+over Zenoh (README, "Where the rig departs from its design card"). No
+process spells a key expression itself.
 
 Payload layout (little-endian, :data:`PAYLOAD_SIZE` = 96 bytes, no padding)::
 
@@ -66,7 +67,6 @@ __all__ = [
     "robot_states_key",
     "state_key",
     "state_key_all",
-    "truth_key",
     "unpack_state",
 ]
 
@@ -208,15 +208,6 @@ def ready_key(robot_id: int) -> str:
 def ready_key_all() -> str:
     """Key expression matching every robot's ready key."""
     return f"{_ROBOT}/*/ready"
-
-
-def truth_key() -> str:
-    """Key the plant publishes ground truth on (read by the recorder only).
-
-    >>> truth_key()
-    'formation/v1/plant/truth'
-    """
-    return f"{KEY_PREFIX}/plant/truth"
 
 
 def robot_id_from_key(key: str) -> int:

@@ -38,7 +38,6 @@ from protocols.neighbour import (
     robot_states_key,
     state_key,
     state_key_all,
-    truth_key,
     unpack_state,
 )
 
@@ -154,7 +153,6 @@ def test_key_expressions() -> None:
     assert liveliness_key_all() == "formation/v1/robot/*/alive"
     assert ready_key(7) == "formation/v1/robot/7/ready"
     assert ready_key_all() == "formation/v1/robot/*/ready"
-    assert truth_key() == "formation/v1/plant/truth"
     assert robot_id_from_key(state_key(42, (-5, 0))) == 42
     for bad_cell in ((0.5, 0), (True, 0), ("1", 2)):
         with pytest.raises(KeyExpressionError):
