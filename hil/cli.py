@@ -8,9 +8,10 @@
     formation-sil bench               # controller step time and real-time factor
 
 Exit status: 0 on success; 1 when ``--require-pass`` is given and an
-objective failed; 2 on bad input (scenario errors name the key, its unit
-and its range; nothing runs); 3 when a rig process died (the message
-names it).
+objective failed (or could not be evaluated: the run was too short); 2 on
+bad input (scenario errors name the key, its unit and its range; nothing
+runs); 3 when a rig process died (the message names it); 130 when
+interrupted (Ctrl-C; what ran is kept).
 """
 
 from __future__ import annotations
@@ -24,6 +25,10 @@ from pathlib import Path
 from firmware_py.controllers import ControllerKind
 from hil.inprocess import RunRecord
 from hil.scenario import Scenario, ScenarioError, load_scenario
+
+
+class UsageError(ValueError):
+    """A command-line option the command cannot take (exit status 2, nothing runs)."""
 
 
 def _scenario_from(args: argparse.Namespace) -> Scenario:
@@ -40,32 +45,60 @@ def _scenario_from(args: argparse.Namespace) -> Scenario:
     return scenario.with_overrides(**changes) if changes else scenario
 
 
+def _kill_spec(spec: str, scenario: Scenario) -> tuple[int, float]:
+    """``--kill-robot K@T``: robot index and simulated time [s], both checked."""
+    robot, sep, at = spec.partition("@")
+    try:
+        k, t_s = int(robot), float(at)
+    except ValueError:
+        k, t_s = -1, float("nan")
+    n = scenario.robot_count
+    if not sep or not 0 <= k < n or not 0.0 <= t_s < scenario.duration_s:
+        raise UsageError(f"--kill-robot expects K@T, K a robot index in 0..{n - 1} and T the simulated "
+                         f"time [s] in [0, {scenario.duration_s:g}), got {spec!r}")
+    return k, t_s
+
+
+def _prepare_out(out: Path, force: bool) -> None:
+    """Make the run directory before anything runs; refuse a non-empty one without --force."""
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file, not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise UsageError(f"output directory {out} is not empty (use --force to overwrite)")
+        from hil.rundir import clear_run_directory
+
+        clear_run_directory(out)  # an earlier run's artefacts only; other files stay
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create the run directory {out}: {exc.strerror or exc}") from None
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from hil.rundir import report_text, write_run_directory
 
     scenario = _scenario_from(args)
     out = Path(args.out) if args.out else Path("runs") / (
         f"{scenario.name}-{args.mode}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if out.exists() and any(out.iterdir()) and not args.force:
-        print(f"formation-sil: output directory {out} is not empty (use --force to overwrite)",
-              file=sys.stderr)
-        return 2
+    kill = _kill_spec(args.kill_robot, scenario) if args.kill_robot is not None else None
     record: RunRecord | None
     if args.mode == "inprocess":
+        if kill is not None or args.can != "auto":
+            raise UsageError("--kill-robot and --can need a rig mode (--mode lockstep or realtime)")
+        _prepare_out(out, args.force)
         from hil.inprocess import run_inprocess
 
         record, failure, written = run_inprocess(scenario, progress=not args.quiet), None, False
         interrupted = False
     else:
-        from hil.launcher import RigError, run_rig
+        from hil.launcher import RigError, RigSetupError, run_rig, use_kernel_can
 
-        kill = None
-        if args.kill_robot is not None:
-            robot, _, at = args.kill_robot.partition("@")
-            kill = (int(robot), float(at or 0.0))
-            if not 0 <= kill[0] < scenario.robot_count:
-                print(f"formation-sil: --kill-robot: no robot {kill[0]}", file=sys.stderr)
-                return 2
+        try:
+            use_kernel_can(args.can, scenario.robot_count)
+        except RigSetupError as exc:
+            raise UsageError(str(exc)) from None
+        _prepare_out(out, args.force)
         try:
             outcome = run_rig(scenario, args.mode, out, progress=not args.quiet, can=args.can,
                               kill_robot_at=kill)
@@ -74,8 +107,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
             return 3
         record, failure, written = outcome.record, outcome.failure, True
         interrupted = outcome.interrupted
+    ended = "interrupted" if interrupted else ("completed" if failure is None else f"stopped: {failure}")
+    summary: dict[str, object] = {"all_pass": False}  # nothing ran: nothing passed
     if record is not None and len(record.truth):
-        summary = write_run_directory(record, out, plots=not args.no_plots, truth_written=written)
+        summary = write_run_directory(record, out, plots=not args.no_plots, truth_written=written, ended=ended)
         print(report_text(summary))
     print(f"run directory: {out}")
     if interrupted:
@@ -91,23 +126,34 @@ def _seeded(scenario: Scenario, start: int, count: int, kinds: list[ControllerKi
     return [scenario.with_overrides(seed=start + k, controller=kind) for kind in kinds for k in range(count)]
 
 
+def _first_seed(scenario: Scenario, args: argparse.Namespace) -> int:
+    """The first seed of a many-seed command; every seed it runs checked against the scenario's range."""
+    from hil.scenario import check_seed
+
+    if args.seeds < 1 or args.jobs < 1:
+        raise UsageError(f"--seeds and --jobs must be at least 1, got --seeds {args.seeds} --jobs {args.jobs}")
+    start = scenario.seed if args.start_seed is None else check_seed(args.start_seed, "--start-seed")
+    check_seed(start + args.seeds - 1, f"the last seed (--start-seed {start} + --seeds {args.seeds} - 1)")
+    return start
+
+
 def _cmd_compare(args: argparse.Namespace) -> int:
     from hil.compare import comparison_table, run_many
 
     scenario = _scenario_from(args)
-    start = scenario.seed if args.start_seed is None else args.start_seed
+    start = _first_seed(scenario, args)
     results = run_many(_seeded(scenario, start, args.seeds, list(ControllerKind)), args.jobs, "compare")
     print(f"scenario {scenario.name}, seeds {start}..{start + args.seeds - 1}, "
-          f"{scenario.duration_s:.0f} s each, parameters +-{100 * scenario.parameter_spread:.0f} %")
+          f"{scenario.duration_s:g} s each, parameters +-{100 * scenario.parameter_spread:.0f} %")
     print(comparison_table(results))
-    return 0
+    return 1 if args.require_pass and not all(r.all_pass for r in results) else 0
 
 
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
     from hil.compare import distribution_text, run_many
 
     scenario = _scenario_from(args)
-    start = scenario.seed if args.start_seed is None else args.start_seed
+    start = _first_seed(scenario, args)
     results = run_many(_seeded(scenario, start, args.seeds, [scenario.controller]), args.jobs, "montecarlo")
     print(f"scenario {scenario.name}, controller {scenario.controller.value}, seeds "
           f"{start}..{start + args.seeds - 1}, parameters +-{100 * scenario.parameter_spread:.0f} %")
@@ -116,30 +162,15 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    """Re-evaluate a run directory from its own truth.csv and scenario.toml; rewrite plots and report."""
-    import json
+    """Re-evaluate a run directory from its own truth.csv and scenario.toml; rewrite
+    summary.json's objectives, the plots and the report."""
+    from hil.rundir import RunDirectoryError, reevaluate_run_directory, report_text
 
-    from hil.metrics import evaluate
-    from hil.rundir import read_truth_csv, report_text
-
-    run = Path(args.run_dir)
-    for name in ("truth.csv", "scenario.toml", "summary.json"):
-        if not (run / name).is_file():
-            print(f"formation-sil: {run} is not a run directory (no {name})", file=sys.stderr)
-            return 2
-    scenario = load_scenario(run / "scenario.toml")
-    _columns, truth = read_truth_csv(run / "truth.csv")
-    summary = json.loads((run / "summary.json").read_text(encoding="utf-8"))
-    result = evaluate(scenario, truth)
-    summary.update(objectives=result["objectives"], edges=result["edges"], all_pass=result["all_pass"])
-    if not args.no_plots:
-        from hil.plots import write_plots, write_timing_plot
-
-        write_plots(scenario, truth, run)
-        write_timing_plot(summary.get("timing") or {}, run)
-    text = report_text(summary)
-    (run / "report.md").write_text(text, encoding="utf-8")
-    print(text)
+    try:
+        summary = reevaluate_run_directory(Path(args.run_dir), plots=not args.no_plots)
+    except RunDirectoryError as exc:
+        raise UsageError(str(exc)) from None
+    print(report_text(summary))
     return 1 if args.require_pass and not summary["all_pass"] else 0
 
 
@@ -164,11 +195,12 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    def common(p: argparse.ArgumentParser) -> None:
+    def common(p: argparse.ArgumentParser, controller: bool = True) -> None:
         p.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: the embedded default)")
         p.add_argument("--duration", type=float, metavar="S", help="override duration_s [s]")
-        p.add_argument("--controller", choices=[k.value for k in ControllerKind],
-                       help="override the scenario's controller")
+        if controller:  # compare runs every controller
+            p.add_argument("--controller", choices=[k.value for k in ControllerKind],
+                           help="override the scenario's controller")
 
     run = sub.add_parser("run", help="run one scenario and write its run directory")
     common(run)
@@ -178,7 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--can", choices=["auto", "medium", "socketcan"], default="auto",
                      help="CAN buses: kernel vcanN if present (auto), the userspace medium, or socketcan")
     run.add_argument("--kill-robot", metavar="K@T",
-                     help="fault injection: kill robot K's firmware at simulated time T s")
+                     help="fault injection (rig modes): kill robot K's firmware at simulated time T s, "
+                          "0 <= T < duration")
     run.add_argument("--seed", type=int, help="override the scenario seed")
     run.add_argument("--out", metavar="DIR", help="run directory (default runs/<name>-<mode>-<time>)")
     run.add_argument("--force", action="store_true", help="write into a non-empty --out")
@@ -192,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("montecarlo", _cmd_montecarlo, "one controller over many seeds: pass rate and error spread"),
     ):
         p = sub.add_parser(name, help=help_text)
-        common(p)
+        common(p, controller=name == "montecarlo")
         p.add_argument("--seeds", type=int, default=20 if name == "montecarlo" else 5,
                        help="number of seeds (default %(default)s)")
         p.add_argument("--start-seed", type=int, help="first seed (default: the scenario's)")
@@ -226,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args))
-    except ScenarioError as exc:
+    except (ScenarioError, UsageError) as exc:
         print(f"formation-sil: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import multiprocessing
 import sys
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 
@@ -12,7 +13,7 @@ import numpy as np
 
 from firmware_py.controllers import ControllerKind
 from hil.inprocess import run_inprocess
-from hil.metrics import evaluate
+from hil.metrics import SATURATION_GRACE_S, SETTLE_S, evaluate
 from hil.scenario import Scenario
 
 
@@ -23,12 +24,12 @@ class RunFigures:
     controller: str
     seed: int
     all_pass: bool
-    max_distance_error_m: float
-    max_bearing_error_rad: float
+    max_distance_error_m: float | None  # None: the run ended before SETTLE_S (not evaluated)
+    max_bearing_error_rad: float | None
     connectivity_margin_m: float
     collision_min_m: float | None
-    saturated_fraction: float
-    flips: int
+    saturated_fraction: float | None  # None: the run ended before SATURATION_GRACE_S
+    flips: int | None
     wall_s: float
 
 
@@ -74,43 +75,53 @@ def _progress(label: str, done: int, total: int, start: float) -> None:
     sys.stderr.flush()
 
 
+def _worst(values: Sequence[float | None], pick: Callable[[list[float]], float] = max, scale: float = 1.0,
+           digits: int = 4) -> str:
+    """The worst of the evaluated values, or "-" when no run reached the window."""
+    evaluated = [v for v in values if v is not None]
+    return f"{scale * pick(evaluated):.{digits}f}" if evaluated else "-"
+
+
 def comparison_table(results: list[RunFigures]) -> str:
-    """One row per controller: worst figures over its seeds."""
+    """One row per controller: worst figures over its seeds ("-": no run reached the window)."""
     lines = [
-        "| controller | runs | pass | worst e_l after 20 s [m] | worst e_phi after 20 s [rad] "
+        f"| controller | runs | pass | worst e_l after {SETTLE_S:g} s [m] | worst e_phi after {SETTLE_S:g} s [rad] "
         "| worst connectivity margin [m] | closest collision-pair approach [m] "
-        "| most ticks at the voltage limit after 2 s | limit-to-limit flips |",
+        f"| most ticks at the voltage limit after {SATURATION_GRACE_S:g} s | limit-to-limit flips |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for kind in ControllerKind:
         rows = [r for r in results if r.controller == kind.value]
         if not rows:
             continue
-        collisions = [r.collision_min_m for r in rows if r.collision_min_m is not None]
-        closest = f"{min(collisions):.3f}" if collisions else "-"
+        saturated = _worst([r.saturated_fraction for r in rows], scale=100.0, digits=2)
+        flips = [r.flips for r in rows if r.flips is not None]
         lines.append(
             f"| {kind.value} | {len(rows)} | {sum(r.all_pass for r in rows)}/{len(rows)} "
-            f"| {max(r.max_distance_error_m for r in rows):.4f} "
-            f"| {max(r.max_bearing_error_rad for r in rows):.4f} "
-            f"| {min(r.connectivity_margin_m for r in rows):.3f} | {closest} "
-            f"| {100 * max(r.saturated_fraction for r in rows):.2f} % | {sum(r.flips for r in rows)} |"
+            f"| {_worst([r.max_distance_error_m for r in rows])} "
+            f"| {_worst([r.max_bearing_error_rad for r in rows])} "
+            f"| {min(r.connectivity_margin_m for r in rows):.3f} "
+            f"| {_worst([r.collision_min_m for r in rows], pick=min, digits=3)} "
+            f"| {saturated}{' %' if saturated != '-' else ''} | {sum(flips) if flips else '-'} |"
         )
     return "\n".join(lines)
 
 
 def distribution_text(results: list[RunFigures]) -> str:
     """Pass rate and the distribution of the steady-state errors over seeds."""
-    e_l = np.array([r.max_distance_error_m for r in results])
-    e_p = np.array([r.max_bearing_error_rad for r in results])
     passed = sum(r.all_pass for r in results)
     failed = [r.seed for r in results if not r.all_pass]
-    lines = [
-        f"pass rate: {passed}/{len(results)}" + (f" (failed seeds: {failed})" if failed else ""),
-        "steady-state max distance error [m]: "
-        + ", ".join(f"p{q} {np.percentile(e_l, q):.4f}" for q in (0, 50, 90, 100)),
-        "steady-state max bearing error [rad]: "
-        + ", ".join(f"p{q} {np.percentile(e_p, q):.4f}" for q in (0, 50, 90, 100)),
+    lines = [f"pass rate: {passed}/{len(results)}" + (f" (failed seeds: {failed})" if failed else "")]
+    for what, values in (("distance error [m]", [r.max_distance_error_m for r in results]),
+                         ("bearing error [rad]", [r.max_bearing_error_rad for r in results])):
+        evaluated = np.array([v for v in values if v is not None])
+        figures = (", ".join(f"p{q} {np.percentile(evaluated, q):.4f}" for q in (0, 50, 90, 100))
+                   if evaluated.size else f"not evaluated (every run ended before {SETTLE_S:g} s)")
+        lines.append(f"max {what} after {SETTLE_S:g} s: {figures}")
+    lines += [
         f"worst connectivity margin [m]: {min(r.connectivity_margin_m for r in results):.3f}",
-        f"max saturated fraction after 2 s: {100 * max(r.saturated_fraction for r in results):.2f} %",
+        f"max saturated fraction after {SATURATION_GRACE_S:g} s: "
+        + (f"{s} %" if (s := _worst([r.saturated_fraction for r in results], scale=100.0, digits=2)) != "-"
+           else "not evaluated"),
     ]
     return "\n".join(lines)

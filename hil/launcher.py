@@ -44,6 +44,32 @@ class RigError(RuntimeError):
     """The rig could not run, or a process died; the message names it."""
 
 
+class RigSetupError(RigError):
+    """The rig cannot start as asked (bad input, nothing was started or written)."""
+
+
+def use_kernel_can(can: str, robot_count: int) -> bool:
+    """Whether the buses are the kernel's ``vcanN`` (True) or the userspace medium.
+
+    ``can``: ``auto`` (the kernel's when every ``vcan0..vcanN-1`` exists),
+    ``medium`` or ``socketcan``.
+
+    Raises
+    ------
+    RigSetupError
+        On ``socketcan`` when the kernel lacks one of the interfaces, or an unknown ``can``.
+    """
+    if can not in ("auto", "medium", "socketcan"):
+        raise RigSetupError(f"--can must be auto, medium or socketcan, got {can!r}")
+    if can == "medium":
+        return False
+    present = all(vcan_available(f"vcan{k}") for k in range(robot_count))
+    if can == "socketcan" and not present:
+        raise RigSetupError(f"--can socketcan needs vcan0..vcan{robot_count - 1} in the kernel "
+                            "(see the README for how to create them; --can medium works without)")
+    return present
+
+
 @dataclass
 class _Child:
     name: str
@@ -140,12 +166,12 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     is called with the ports once every process has been started.
     """
     n = scenario.robot_count
+    use_kernel = use_kernel_can(can, n)  # before anything is written
+    if kill_robot_at is not None and not (0 <= kill_robot_at[0] < n and kill_robot_at[1] >= 0.0):
+        raise RigSetupError(f"kill_robot_at needs a robot in 0..{n - 1} and a time >= 0 s, got {kill_robot_at}")
     for sub in ("can", "logs", "timing"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(scenario.to_toml(), encoding="utf-8")
-    use_kernel = can == "socketcan" or (can == "auto" and all(vcan_available(f"vcan{k}") for k in range(n)))
-    if can == "socketcan" and not all(vcan_available(f"vcan{k}") for k in range(n)):
-        raise RigError(f"--can socketcan needs vcan0..vcan{n - 1} in the kernel")
     logs = out / "logs"
     children: list[_Child] = []
     recorder = None
@@ -223,6 +249,7 @@ def _supervise(scenario: Scenario, plant: _Child, firmware: list[_Child], others
     """Follow the plant's progress; end the run when it is done or when a process dies."""
     bar = Progress(f"{scenario.name} [rig]", scenario.duration_s, enabled=show)
     sim_t = 0.0
+    started = False  # the plant reported its first tick: every firmware passed the start barrier
     failure: str | None = None
     grace_until_sim: float | None = None
     grace_until_wall = 0.0
@@ -234,6 +261,7 @@ def _supervise(scenario: Scenario, plant: _Child, firmware: list[_Child], others
             line = ""
         if line.startswith("PROGRESS"):
             sim_t = float(line.split()[2])
+            started = True
             bar.update(sim_t)
         elif line in ("DONE", "STOPPED"):
             done = True
@@ -242,7 +270,8 @@ def _supervise(scenario: Scenario, plant: _Child, firmware: list[_Child], others
             if not done and failure is None:
                 failure = f"plant (pid {plant.pid}) died with exit code {code}; see logs/plant.log"
             break
-        if kill_robot_at is not None and sim_t >= kill_robot_at[1]:
+        if kill_robot_at is not None and started and sim_t >= kill_robot_at[1]:
+            # Never before the start: a robot killed at the barrier would hold every other one there.
             victim = firmware[kill_robot_at[0]]
             victim.popen.send_signal(signal.SIGKILL)
             kill_robot_at = None

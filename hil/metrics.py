@@ -1,6 +1,11 @@
 """The paper's three objectives and the run's figures, measured from ground truth.
 
 Pure numpy on the ``truth.csv`` table; never the controllers' estimates.
+
+An objective judged on a window (iii after ``SETTLE_S``, voltage after
+``SATURATION_GRACE_S``) whose window holds no tick is not evaluated:
+``"pass": None, "evaluated": False`` and a ``reason``; ``all_pass`` is true
+only when every objective was evaluated and passed.
 """
 
 from __future__ import annotations
@@ -34,6 +39,16 @@ class TruthView:
 
     @classmethod
     def of(cls, truth: np.ndarray, robot_count: int) -> TruthView:
+        """Views of a (ticks, 1 + 9 n) truth table.
+
+        Raises
+        ------
+        ValueError
+            If the table is not two-dimensional with ``1 + 9 * robot_count`` columns.
+        """
+        expected = 1 + 9 * robot_count
+        if truth.ndim != 2 or truth.shape[1] != expected:
+            raise ValueError(f"truth has shape {truth.shape}, expected (ticks, {expected}) for {robot_count} robots")
         per = truth[:, 1:].reshape(truth.shape[0], robot_count, 9)
         return cls(t=truth[:, 0], x=per[:, :, 0], y=per[:, :, 1], theta=per[:, :, 2],
                    w=per[:, :, 3:5], i=per[:, :, 5:7], u=per[:, :, 7:9])
@@ -69,14 +84,33 @@ def pair_kinds(scenario: Scenario, hx0: np.ndarray, hy0: np.ndarray) -> dict[tup
     return kinds
 
 
+def _not_evaluated(after_s: float, t: np.ndarray) -> str:
+    """Why a window starting at ``after_s`` holds no tick."""
+    return f"no tick at or after {after_s:g} s; the last is at {float(t[-1]):.3f} s"
+
+
 def evaluate(scenario: Scenario, truth: np.ndarray) -> dict[str, Any]:
-    """Objectives, per-edge metrics and voltage figures of one run (JSON-ready)."""
+    """Objectives, per-edge metrics and voltage figures of one run (JSON-ready but for inf).
+
+    ``truth``: (ticks, 1 + 9 n), the ``truth.csv`` table. Every objective has
+    ``pass`` (bool, or None when not evaluated), ``evaluated``, ``reason``
+    (None, or why it was not evaluated) and its figures (None when not
+    evaluated). The windowed ones have ``after_s`` (the window's start [s])
+    and ``window_ticks``.
+
+    Raises
+    ------
+    ValueError
+        If ``truth`` has no tick or its columns do not match the scenario's robot count.
+    """
     view = TruthView.of(truth, scenario.robot_count)
+    if len(view.t) == 0:
+        raise ValueError("truth has no tick")
     hx, hy = view.points(scenario.offset_m)
     b = scenario.bounds
     kinds = pair_kinds(scenario, hx[0], hy[0])
-    settle_s = min(SETTLE_S, float(view.t[-1]))  # a run shorter than 20 s is judged on its last tick
-    settle = view.t >= settle_s
+    settle = view.t >= SETTLE_S
+    settled = bool(settle.any())
     heading = frame_heading(scenario, view.t)
     edges = []
     connected_margin = math.inf
@@ -97,48 +131,74 @@ def evaluate(scenario: Scenario, truth: np.ndarray) -> dict[str, Any]:
             phi = np.arctan2(hy[:, parent] - hy[:, child], hx[:, parent] - hx[:, child])
             e_l = dist - target.l_d_m
             e_phi = _wrap(phi - target.bearing_rad - heading)
+            steady: dict[str, float | None] = dict.fromkeys(
+                ("steady_max_distance_error_m", "steady_max_bearing_error_rad", "steady_rms_distance_error_m"))
+            if settled:
+                steady = {"steady_max_distance_error_m": float(np.abs(e_l[settle]).max()),
+                          "steady_max_bearing_error_rad": float(np.abs(e_phi[settle]).max()),
+                          "steady_rms_distance_error_m": float(np.sqrt(np.mean(e_l[settle] ** 2)))}
+                worst_l = max(worst_l, steady["steady_max_distance_error_m"] or 0.0)
+                worst_phi = max(worst_phi, steady["steady_max_bearing_error_rad"] or 0.0)
             edge.update({
                 "i": child, "j": parent, "l_d_m": target.l_d_m,
                 "phi_d_rad": float(_wrap(np.array(target.bearing_rad + scenario.formation_heading_rad))),
-                "steady_max_distance_error_m": float(np.abs(e_l[settle]).max()),
-                "steady_max_bearing_error_rad": float(np.abs(e_phi[settle]).max()),
-                "steady_rms_distance_error_m": float(np.sqrt(np.mean(e_l[settle] ** 2))),
+                **steady,
                 "final_distance_error_m": float(e_l[-1]), "final_bearing_error_rad": float(e_phi[-1]),
             })
-            worst_l = max(worst_l, edge["steady_max_distance_error_m"])  # type: ignore[arg-type]
-            worst_phi = max(worst_phi, edge["steady_max_bearing_error_rad"])  # type: ignore[arg-type]
         edges.append(edge)
-    voltage = voltage_figures(scenario, view)
+    formation: dict[str, Any] = {
+        "pass": worst_l <= ZETA_DISTANCE_M and worst_phi <= ZETA_BEARING_RAD, "evaluated": True, "reason": None,
+        "after_s": SETTLE_S, "window_ticks": int(settle.sum()), "max_distance_error_m": worst_l,
+        "max_bearing_error_rad": worst_phi, "zeta1_m": ZETA_DISTANCE_M, "zeta2_rad": ZETA_BEARING_RAD}
+    if not settled:
+        formation.update({"pass": None, "evaluated": False, "reason": _not_evaluated(SETTLE_S, view.t),
+                          "max_distance_error_m": None, "max_bearing_error_rad": None})
+    voltage: dict[str, Any] = voltage_figures(scenario, view)
+    if voltage["window_ticks"]:
+        voltage = {"pass": voltage["saturated_fraction"] < SATURATION_LIMIT_FRACTION
+                   and voltage["limit_to_limit_flips"] == 0, "evaluated": True, "reason": None, **voltage}
+    else:
+        voltage = {"pass": None, "evaluated": False, "reason": _not_evaluated(SATURATION_GRACE_S, view.t),
+                   **voltage}
     objectives: dict[str, dict[str, Any]] = {
-        "i_connectivity": {"pass": connected_margin > 0.0, "worst_margin_m": connected_margin,
+        "i_connectivity": {"pass": connected_margin > 0.0, "evaluated": True, "reason": None,
+                           "worst_margin_m": connected_margin,
                            "pairs": sum(k != "collision" for k in kinds.values())},
-        "ii_collision": {"pass": collision_min > b.l_min_m, "min_distance_m": collision_min,
+        "ii_collision": {"pass": collision_min > b.l_min_m, "evaluated": True, "reason": None,
+                         "min_distance_m": collision_min,
                          "pairs": sum(k == "collision" for k in kinds.values())},
-        "iii_formation": {"pass": worst_l <= ZETA_DISTANCE_M and worst_phi <= ZETA_BEARING_RAD,
-                          "after_s": settle_s, "max_distance_error_m": worst_l,
-                          "max_bearing_error_rad": worst_phi, "zeta1_m": ZETA_DISTANCE_M,
-                          "zeta2_rad": ZETA_BEARING_RAD},
-        "voltage": {"pass": voltage["saturated_fraction"] < SATURATION_LIMIT_FRACTION
-                    and voltage["limit_to_limit_flips"] == 0, **voltage},
+        "iii_formation": formation,
+        "voltage": voltage,
     }
     if not math.isfinite(collision_min):
         objectives["ii_collision"]["min_distance_m"] = None
-        objectives["ii_collision"]["pass"] = True
-    return {"objectives": objectives, "edges": edges,
-            "all_pass": all(o["pass"] for o in objectives.values())}
+        objectives["ii_collision"]["pass"] = True  # no pair started out of range: nothing can collide
+    return {"objectives": objectives, "edges": edges, "all_pass": all_passed(objectives)}
 
 
-def voltage_figures(scenario: Scenario, view: TruthView) -> dict[str, float]:
-    """Saturation after the grace period and the voltage's tick-to-tick variation."""
+def all_passed(objectives: dict[str, dict[str, Any]]) -> bool:
+    """True only when every objective was evaluated and passed."""
+    return all(bool(o["evaluated"] and o["pass"]) for o in objectives.values())
+
+
+def voltage_figures(scenario: Scenario, view: TruthView) -> dict[str, Any]:
+    """Saturation after the grace period and the voltage's tick-to-tick variation.
+
+    The figures are None when no tick lies in the window (``window_ticks`` 0).
+    """
     limit = scenario.nominal.bus_voltage_v
     late = view.t >= SATURATION_GRACE_S
     u = view.u[late]
     at_limit = np.abs(u) >= limit * (1 - 1e-9)
     du = np.abs(np.diff(u, axis=0))
     flips = (at_limit[1:] & at_limit[:-1] & (np.sign(u[1:]) != np.sign(u[:-1])))
+    if not u.size:
+        return {"after_s": SATURATION_GRACE_S, "window_ticks": 0, "saturated_fraction": None,
+                "limit_to_limit_flips": None, "step_p99_v": None, "step_max_v": None}
     return {
         "after_s": SATURATION_GRACE_S,
-        "saturated_fraction": float(np.mean(np.any(at_limit, axis=(1, 2)))) if u.size else 0.0,
+        "window_ticks": int(late.sum()),
+        "saturated_fraction": float(np.mean(np.any(at_limit, axis=(1, 2)))),
         "limit_to_limit_flips": int(flips.sum()),
         "step_p99_v": float(np.percentile(du, 99)) if du.size else 0.0,
         "step_max_v": float(du.max()) if du.size else 0.0,

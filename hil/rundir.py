@@ -1,6 +1,11 @@
 """The run directory (rig.md, a contract that tests and tools read).
 
-``summary.json``, ``truth.csv``, ``scenario.toml``, plots and ``report.md``.
+``summary.json``, ``truth.csv``, ``scenario.toml``, plots and ``report.md``
+(the rig modes add ``can/``, ``logs/`` and ``timing/``).
+
+Exceptions: ``RunDirectoryError`` (a ``ValueError``) for a run directory
+or ``truth.csv`` that cannot be read back; its message is one line naming
+the file and, where known, the line and what is wrong.
 """
 
 from __future__ import annotations
@@ -16,10 +21,24 @@ import numpy as np
 
 from hil.inprocess import RunRecord
 from hil.metrics import evaluate
+from hil.scenario import Scenario, ScenarioError, load_scenario
 from hil.timing import cpu_per_tick_us
+from plant.simulator import truth_columns
 
 _PACKAGES = ("formation-sil", "numpy", "scipy", "python-can", "cantools", "eclipse-zenoh",
              "pymavlink", "matplotlib")
+
+RUN_FILES = ("summary.json", "truth.csv", "scenario.toml", "report.md")
+PLOT_NAMES = ("trajectories.png", "distances.png", "bearing_errors.png", "wheels.png", "timing.png")
+# What the rig writes in its subdirectories (launcher, plant, firmware, CAN medium or recorder).
+_RIG_FILES = {"can": ("*.log", "bus_stats.json", "bus_stats.json.tmp*", ".medium-port"),
+              "logs": ("*.log",),
+              "timing": ("*.json", "*_samples.npz")}
+COMPLETED = "completed"
+
+
+class RunDirectoryError(ValueError):
+    """A run directory, or one of its files, that cannot be read back (the message names the file)."""
 
 
 def package_versions() -> dict[str, str]:
@@ -39,9 +58,63 @@ def write_truth_csv(path: Path, columns: list[str], truth: np.ndarray) -> None:
 
 
 def read_truth_csv(path: Path) -> tuple[list[str], np.ndarray]:
-    with open(path, encoding="utf-8") as f:
-        columns = f.readline().strip().split(",")
-    return columns, np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    """Read ``truth.csv`` back: its columns and the (ticks, columns) table.
+
+    A header-only file gives a (0, columns) table (a rig run stopped before
+    its first tick); whether that is enough is the caller's decision.
+
+    Raises
+    ------
+    RunDirectoryError
+        If the file is missing, unreadable or empty, its header is not
+        ``t`` then 9 columns per robot, a row has the wrong number of
+        fields, a field is not a number, the last line is cut short (no
+        end of line: a truncated file) or the time does not increase.
+    """
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise RunDirectoryError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RunDirectoryError(f"{path}: cannot be read: {exc}") from None
+    if not text:
+        raise RunDirectoryError(f"{path}: empty (not even a header)")
+    if not text.endswith("\n"):
+        last = text.count("\n") + 1
+        raise RunDirectoryError(f"{path} line {last}: cut short (no end of line); the file is truncated")
+    lines = text[:-1].split("\n")
+    columns = lines[0].split(",")
+    robots = (len(columns) - 1) // 9
+    if robots < 1 or columns != truth_columns(robots):
+        raise RunDirectoryError(f"{path} line 1: not a truth.csv header (t, then x0, y0, theta0, w0_r, w0_l, "
+                                f"i0_r, i0_l, u0_r, u0_l per robot); got {lines[0][:60]!r}")
+    for number, line in enumerate(lines[1:], 2):
+        fields = line.count(",") + 1
+        if fields != len(columns):
+            what = "an empty line" if not line else f"{fields} fields"
+            raise RunDirectoryError(f"{path} line {number}: {what}, expected {len(columns)} (the header's)")
+    if len(lines) == 1:
+        return columns, np.empty((0, len(columns)))
+    try:
+        truth = np.loadtxt(lines[1:], delimiter=",", ndmin=2)
+    except ValueError:
+        raise RunDirectoryError(_first_non_number(path, lines)) from None
+    back = np.flatnonzero(~(np.diff(truth[:, 0]) > 0))
+    if back.size:
+        row = int(back[0]) + 1
+        raise RunDirectoryError(f"{path} line {row + 2}: t = {float(truth[row, 0])!r} s does not follow "
+                                f"t = {float(truth[row - 1, 0])!r} s")
+    return columns, truth
+
+
+def _first_non_number(path: Path, lines: list[str]) -> str:
+    for number, line in enumerate(lines[1:], 2):
+        for k, field in enumerate(line.split(",")):
+            try:
+                float(field)
+            except ValueError:
+                return f"{path} line {number}: {field[:30]!r} is not a number (column {k + 1})"
+    return f"{path}: not a table of numbers"
 
 
 def _finite(obj: object) -> object:
@@ -57,27 +130,44 @@ def _finite(obj: object) -> object:
     return obj
 
 
-def build_summary(record: RunRecord) -> dict[str, Any]:
-    """The ``summary.json`` of a run (JSON-ready: no inf or nan)."""
+def build_summary(record: RunRecord, ended: str = COMPLETED) -> dict[str, Any]:
+    """The ``summary.json`` of a run (JSON-ready: no inf or nan).
+
+    ``ended``: ``"completed"``, ``"interrupted"`` or ``"stopped: <why>"``
+    (free text), stored as ``ended``. ``all_pass`` is true only for a
+    completed run whose every objective was evaluated and passed.
+    ``plots`` lists the plot files written (none here; see
+    ``write_run_directory``).
+
+    Raises
+    ------
+    ValueError
+        If ``ended`` is empty.
+    """
+    if not ended.strip():
+        raise ValueError("ended must say how the run ended ('completed', 'interrupted', 'stopped: <why>')")
     s = record.scenario
     result = evaluate(s, record.truth)
+    simulated_s = len(record.truth) * s.period_ns * 1e-9  # what ran (a stopped run is shorter)
     summary: dict[str, Any] = _finite({  # type: ignore[assignment]
         "scenario": s.name,
         "seed": s.seed,
         "mode": record.mode,
+        "ended": ended,
         "controller": s.controller.value,
         "bearing_frame": s.bearing_frame,
         "robots": s.robot_count,
         "control_rate_hz": s.control_rate_hz,
         "exchange_rate_hz": s.exchange_rate_hz,
-        "simulated_s": len(record.truth) * s.period_ns * 1e-9,  # what ran (a stopped run is shorter)
+        "duration_s": s.duration_s,
+        "simulated_s": simulated_s,
         "wall_s": record.wall_s,
-        "real_time_factor": len(record.truth) * s.period_ns * 1e-9 / record.wall_s if record.wall_s > 0 else None,
-        "geometry": {"L_min_m": s.bounds.l_min_m, "L_max_m": s.bounds.l_max_m, "L_p_m": s.bounds.l_p_m,
-                     "offset_d_m": s.offset_m, "bus_voltage_v": s.nominal.bus_voltage_v},
-        "all_pass": result["all_pass"],
+        "real_time_factor": simulated_s / record.wall_s if record.wall_s > 0 else None,
+        "geometry": _geometry(s),
+        "all_pass": bool(result["all_pass"]) and ended == COMPLETED,
         "objectives": result["objectives"],
         "edges": result["edges"],
+        "plots": [],
         "timing": record.timing,
         "firmware": record.firmware_stats,
         "versions": package_versions(),
@@ -85,65 +175,215 @@ def build_summary(record: RunRecord) -> dict[str, Any]:
     return summary
 
 
+def _geometry(s: Scenario) -> dict[str, float]:
+    return {"L_min_m": s.bounds.l_min_m, "L_max_m": s.bounds.l_max_m, "L_p_m": s.bounds.l_p_m,
+            "offset_d_m": s.offset_m, "bus_voltage_v": s.nominal.bus_voltage_v}
+
+
 def write_run_directory(record: RunRecord, out: Path, plots: bool = True,
-                        truth_written: bool = False) -> dict[str, Any]:
+                        truth_written: bool = False, ended: str = COMPLETED) -> dict[str, Any]:
     """Write the whole run directory; returns the summary.
 
     ``truth_written``: the plant process already wrote ``truth.csv``.
+    ``ended``: how the run ended (see ``build_summary``). Files of an
+    earlier run are not removed here (see ``clear_run_directory``).
     """
     out.mkdir(parents=True, exist_ok=True)
-    summary = build_summary(record)
+    summary = build_summary(record, ended)
     if not truth_written:
         write_truth_csv(out / "truth.csv", record.columns, record.truth)
     (out / "scenario.toml").write_text(record.scenario.to_toml(), encoding="utf-8")
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    _write_summary(out, summary)  # before the plots: a plot that fails leaves a readable directory
     if plots:
-        from hil.plots import write_plots, write_timing_plot  # matplotlib only where plots are wanted
-
-        write_plots(record.scenario, record.truth, out)
-        write_timing_plot(record.timing, out)
+        summary["plots"] = _draw_plots(record.scenario, record.truth, record.timing, out)
+        _write_summary(out, summary)
     (out / "report.md").write_text(report_text(summary), encoding="utf-8")
     return summary
 
 
+def _write_summary(out: Path, summary: dict[str, Any]) -> None:
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+
+
+def _draw_plots(scenario: Scenario, truth: np.ndarray, timing: dict[str, Any], out: Path) -> list[str]:
+    """Write the plots; return the names of those written."""
+    from hil.plots import write_plots, write_timing_plot  # matplotlib only where plots are wanted
+
+    written = [path.name for path in write_plots(scenario, truth, out)]
+    timing_plot = write_timing_plot(timing, out)
+    if timing_plot is not None:
+        written.append(timing_plot.name)
+    return written
+
+
+def clear_run_directory(out: Path) -> None:
+    """Remove an earlier run's artefacts from ``out``, and nothing else.
+
+    Removed: ``summary.json``, ``truth.csv``, ``scenario.toml``,
+    ``report.md``, the plots (``PLOT_NAMES``) and, in ``can/``, ``logs/``
+    and ``timing/``, the files the rig writes there (candump logs, bus
+    statistics, process logs, timing JSON and sample files); each of these
+    subdirectories goes too once empty. Any other file or directory stays,
+    and a symbolic link is removed, never followed. A missing ``out`` is
+    left alone.
+
+    Raises
+    ------
+    OSError
+        If an artefact cannot be removed (permissions).
+    """
+    for name in (*RUN_FILES, *PLOT_NAMES):
+        _remove_file(out / name)
+    for sub, patterns in _RIG_FILES.items():
+        folder = out / sub
+        if folder.is_symlink() or not folder.is_dir():
+            continue
+        for pattern in patterns:
+            for path in folder.glob(pattern):
+                _remove_file(path)
+        if not any(folder.iterdir()):
+            folder.rmdir()
+
+
+def _remove_file(path: Path) -> None:
+    if path.is_symlink() or path.is_file():
+        path.unlink()
+
+
+def read_summary(path: Path) -> dict[str, Any]:
+    """Read ``summary.json`` back.
+
+    Raises
+    ------
+    RunDirectoryError
+        If it is missing, not valid JSON, not an object, or lacks a key the report needs.
+    """
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise RunDirectoryError(f"{path}: no such file") from None
+    except json.JSONDecodeError as exc:
+        raise RunDirectoryError(f"{path} line {exc.lineno}: not valid JSON ({exc.msg})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RunDirectoryError(f"{path}: cannot be read: {exc}") from None
+    if not isinstance(summary, dict):
+        raise RunDirectoryError(f"{path}: not a JSON object")
+    for key in ("scenario", "seed", "mode", "controller", "robots", "control_rate_hz", "exchange_rate_hz",
+                "simulated_s", "wall_s"):
+        if key not in summary:
+            raise RunDirectoryError(f"{path}: no {key!r} (not a run summary)")
+    return summary
+
+
+def reevaluate_run_directory(run: Path, plots: bool) -> dict[str, Any]:
+    """Re-evaluate a run directory from its own ``truth.csv`` and ``scenario.toml``.
+
+    Rewrites ``summary.json`` (``objectives``, ``edges``, ``all_pass``,
+    ``geometry`` and ``plots``; timing and the rest are kept), ``report.md``
+    and, with ``plots``, the plots. Without ``plots`` the plots already in
+    the directory stay, as drawn before. Returns the summary.
+
+    Raises
+    ------
+    RunDirectoryError
+        If ``run`` is not a run directory (no ``truth.csv``,
+        ``scenario.toml`` or ``summary.json``), or one of them is invalid:
+        a truncated or malformed ``truth.csv``, one without ticks or whose
+        columns do not match the scenario's robot count, an invalid
+        scenario or ``summary.json``.
+    """
+    for name in ("truth.csv", "scenario.toml", "summary.json"):
+        if not (run / name).is_file():
+            raise RunDirectoryError(f"{run} is not a run directory (no {name})")
+    try:
+        scenario = load_scenario(run / "scenario.toml")
+    except ScenarioError as exc:
+        text = str(exc)
+        raise RunDirectoryError(text if str(run) in text else f"{run / 'scenario.toml'}: {text}") from None
+    columns, truth = read_truth_csv(run / "truth.csv")
+    if len(truth) == 0:
+        raise RunDirectoryError(f"{run / 'truth.csv'}: a header only, no tick")
+    robots = (len(columns) - 1) // 9
+    if robots != scenario.robot_count:
+        raise RunDirectoryError(f"{run / 'truth.csv'}: columns for {robots} robots, but "
+                                f"{run / 'scenario.toml'} has {scenario.robot_count}")
+    summary = read_summary(run / "summary.json")
+    result = evaluate(scenario, truth)
+    if "ended" not in summary:  # written before summaries said how a run ended
+        summary["ended"] = (COMPLETED if len(truth) == scenario.ticks
+                            else f"stopped: truth.csv holds {len(truth)} of {scenario.ticks} ticks")
+    if "duration_s" not in summary:
+        summary["duration_s"] = scenario.duration_s
+    fresh: dict[str, Any] = _finite({  # type: ignore[assignment]
+        "geometry": _geometry(scenario),
+        "all_pass": bool(result["all_pass"]) and summary["ended"] == COMPLETED,
+        "objectives": result["objectives"],
+        "edges": result["edges"],
+    })
+    summary.update(fresh)
+    if plots:
+        timing = summary.get("timing")
+        summary["plots"] = _draw_plots(scenario, truth, timing if isinstance(timing, dict) else {}, run)
+    else:
+        summary["plots"] = [name for name in PLOT_NAMES if (run / name).is_file()]
+    _write_summary(run, summary)
+    (run / "report.md").write_text(report_text(summary), encoding="utf-8")
+    return summary
+
+
+def _verdict(objective: dict[str, Any]) -> str:
+    if not objective["evaluated"]:
+        return f"not evaluated ({objective['reason']})"
+    return "PASS" if objective["pass"] else "FAIL"
+
+
 def report_text(summary: dict[str, Any]) -> str:
     """A short human-readable report of a summary."""
-    o = summary["objectives"]  # type: ignore[index]
-    mark = {True: "PASS", False: "FAIL"}
+    o = summary["objectives"]
+    conn, coll, form, volt = o["i_connectivity"], o["ii_collision"], o["iii_formation"], o["voltage"]
     lines = [
         f"# Run report: {summary['scenario']} ({summary['mode']}, {summary['controller']}, "
         f"seed {summary['seed']})",
         "",
+    ]
+    ended = " ".join(str(summary["ended"]).split())
+    if ended != COMPLETED:
+        lines += [f"**The run did not complete ({ended}): it ended at {summary['simulated_s']:.3f} s simulated "
+                  f"of the scenario's {summary['duration_s']:g} s.** The objectives judge only what ran.", ""]
+    form_figure = volt_figure = "-"
+    if form["evaluated"]:
+        form_figure = (f"max distance error {form['max_distance_error_m']:.4f} m, max bearing error "
+                       f"{form['max_bearing_error_rad']:.4f} rad, over {form['window_ticks']} ticks")
+    if volt["evaluated"]:
+        volt_figure = (f"{100 * volt['saturated_fraction']:.2f} % ticks at the limit, "
+                       f"{volt['limit_to_limit_flips']} limit-to-limit flips, p99 step "
+                       f"{volt['step_p99_v']:.3f} V, over {volt['window_ticks']} ticks")
+    lines += [
         f"Simulated {summary['simulated_s']:.1f} s in {summary['wall_s']:.1f} s wall "
-        f"({summary['real_time_factor']:.2f}x real time), {summary['robots']} robots, "
+        f"({_fmt(summary['real_time_factor'], 2)}x real time), {summary['robots']} robots, "
         f"{summary['control_rate_hz']:.0f} Hz control, {summary['exchange_rate_hz']:.0f} Hz exchange.",
         "",
         "| objective | result | figure |",
         "|---|---|---|",
-        f"| (i) connectivity kept ({o['i_connectivity']['pairs']} pairs) | "
-        f"{mark[o['i_connectivity']['pass']]} | worst margin to L_min/L_max "
-        f"{o['i_connectivity']['worst_margin_m']:.3f} m |",
-        f"| (ii) no collision ({o['ii_collision']['pairs']} pairs) | {mark[o['ii_collision']['pass']]} | "
-        f"closest approach {_fmt(o['ii_collision']['min_distance_m'])} m |",
-        f"| (iii) formation after {o['iii_formation']['after_s']:.0f} s | "
-        f"{mark[o['iii_formation']['pass']]} | max distance error "
-        f"{o['iii_formation']['max_distance_error_m']:.4f} m, max bearing error "
-        f"{o['iii_formation']['max_bearing_error_rad']:.4f} rad |",
-        f"| voltage after {o['voltage']['after_s']:.0f} s | {mark[o['voltage']['pass']]} | "
-        f"{100 * o['voltage']['saturated_fraction']:.2f} % ticks at the limit, "
-        f"{o['voltage']['limit_to_limit_flips']} limit-to-limit flips, p99 step "
-        f"{o['voltage']['step_p99_v']:.3f} V |",
+        f"| (i) connectivity kept ({conn['pairs']} pairs) | {_verdict(conn)} | worst margin to L_min/L_max "
+        f"{_fmt(conn['worst_margin_m'])} m |",
+        f"| (ii) no collision ({coll['pairs']} pairs) | {_verdict(coll)} | "
+        f"closest approach {_fmt(coll['min_distance_m'])} m |",
+        f"| (iii) formation after {form['after_s']:g} s | {_verdict(form)} | {form_figure} |",
+        f"| voltage after {volt['after_s']:g} s | {_verdict(volt)} | {volt_figure} |",
         "",
-        "| edge | kind | min l [m] | max l [m] | steady max e_l [m] | steady max e_phi [rad] |",
+        f"| edge | kind | min l [m] | max l [m] | max e_l after {form['after_s']:g} s [m] "
+        f"| max e_phi after {form['after_s']:g} s [rad] |",
         "|---|---|---|---|---|---|",
     ]
-    for e in summary["edges"]:  # type: ignore[union-attr]
+    for e in summary["edges"]:
         lines.append(
             f"| {e['i']}-{e['j']} | {e['kind']} | {e['min_distance_m']:.3f} | {e['max_distance_m']:.3f} | "
             f"{_fmt(e.get('steady_max_distance_error_m'), 4)} | {_fmt(e.get('steady_max_bearing_error_rad'), 4)} |"
         )
     lines += _timing_lines(summary.get("timing") or {})
-    lines += ["", "Plots: trajectories.png, distances.png, bearing_errors.png, wheels.png.", ""]
+    plots = summary.get("plots") or []
+    lines += ["", f"Plots: {', '.join(plots)}." if plots else "Plots: none written.", ""]
     return "\n".join(lines)
 
 

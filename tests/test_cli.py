@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-
 import tomllib
 
 from hil.cli import main
@@ -68,3 +67,71 @@ def test_bench_prints_every_figure_and_restores_the_firmware_step(capsys) -> Non
                  "ceiling, the same run with firmware steps that cost nothing"):
         assert line in out
     assert FirmwareCore.step is step  # the instrumented and the free runs put the real step back
+
+
+def test_bad_options_exit_2_before_anything_runs_or_is_written(tmp_path, capsys) -> None:  # noqa: ANN001
+    out = tmp_path / "run"
+    for kill in ("x@1", "1@abc", "1", "9@1", "1@-1", "1@30"):
+        assert main(["run", "--duration", "2", "--kill-robot", kill, "--out", str(out), "--quiet"]) == 2, kill
+        assert "--kill-robot expects K@T" in capsys.readouterr().err
+    assert main(["run", "--mode", "inprocess", "--kill-robot", "1@1", "--out", str(out), "--quiet"]) == 2
+    assert "need a rig mode" in capsys.readouterr().err
+    a_file = tmp_path / "afile"
+    a_file.write_text("mine")
+    for target in (a_file, a_file / "sub"):
+        assert main(["run", "--mode", "inprocess", "--duration", "0.5", "--out", str(target), "--quiet"]) == 2
+        assert str(a_file) in capsys.readouterr().err
+    assert a_file.read_text() == "mine"
+    assert not out.exists()
+
+
+def test_socketcan_without_kernel_vcan_is_bad_input_and_writes_nothing(tmp_path, capsys) -> None:  # noqa: ANN001
+    import pytest
+
+    from hil.canbus import vcan_available
+
+    if all(vcan_available(f"vcan{k}") for k in range(5)):
+        pytest.skip("this kernel has vcan0..vcan4")
+    out = tmp_path / "run"
+    assert main(["run", "--duration", "1", "--can", "socketcan", "--out", str(out), "--quiet"]) == 2
+    assert "needs vcan0..vcan4" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_force_replaces_an_earlier_run_but_keeps_other_files(tmp_path) -> None:  # noqa: ANN001
+    out = tmp_path / "run"
+    (out / "can").mkdir(parents=True)
+    (out / "can" / "vcan0.log").write_text("stale")
+    (out / "timing.png").write_bytes(b"stale")
+    (out / "my-notes.txt").write_text("keep me")
+    assert main(["run", "--mode", "inprocess", "--duration", "0.5", "--out", str(out), "--quiet",
+                 "--no-plots"]) == 2  # not empty
+    assert main(["run", "--mode", "inprocess", "--duration", "0.5", "--out", str(out), "--quiet",
+                 "--no-plots", "--force"]) == 0
+    assert not (out / "can").exists() and not (out / "timing.png").exists()
+    assert (out / "my-notes.txt").read_text() == "keep me"
+    assert json.loads((out / "summary.json").read_text())["mode"] == "inprocess"
+
+
+def test_compare_require_pass_fails_when_a_run_fails(capsys) -> None:  # noqa: ANN001
+    import pytest
+
+    # 0.5 s is too short to judge the formation objective: no run passes.
+    args = ["compare", "--seeds", "1", "--duration", "0.5", "--jobs", "1"]
+    assert main(args) == 0
+    assert main([*args, "--require-pass"]) == 1
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as refused:  # compare runs every controller: no --controller
+        main([*args, "--controller", "fuzzy_dsc"])
+    assert refused.value.code == 2
+
+
+def test_killed_robot_ends_the_run_with_3_and_the_run_directory_says_so(tmp_path, capsys) -> None:  # noqa: ANN001
+    out = tmp_path / "run"
+    # Killed at t = 0: after the start barrier, not before it (which once held the rig for 60 s).
+    assert main(["run", "--duration", "1.5", "--kill-robot", "3@0", "--out", str(out), "--quiet",
+                 "--no-plots"]) == 3
+    assert "robot3" in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ended"].startswith("stopped: robot3")
+    assert "robot3" in (out / "report.md").read_text()
