@@ -135,3 +135,13 @@ def test_killed_robot_ends_the_run_with_3_and_the_run_directory_says_so(tmp_path
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ended"].startswith("stopped: robot3")
     assert "robot3" in (out / "report.md").read_text()
+
+
+def test_many_seed_commands_check_their_seeds_before_running(capsys) -> None:  # noqa: ANN001
+    for args in (["--start-seed", "-1"], ["--start-seed", "4294967295", "--seeds", "2"], ["--seeds", "0"],
+                 ["--jobs", "0"]):
+        for command in ("compare", "montecarlo"):
+            assert main([command, "--duration", "0.5", *args]) == 2, (command, args)
+            err = capsys.readouterr().err
+            assert err.startswith("formation-sil: ") and "\n" == err[-1] and err.count("\n") == 1, err
+            assert ("seed" in err) or ("--jobs" in err), err
