@@ -28,8 +28,11 @@ session's declarations reach the router in order), so a cell watched
 before and after never misses a state; a robot that crosses into another
 cell publishes that state on both cells' keys, so whoever watched the old
 cell sees it leave. Overlapping subscriptions and those double puts
-deliver a state twice: a payload equal to the last one accepted from its
-robot is dropped (``stats.overlap_duplicates``).
+deliver a state twice: a payload equal to one of the last
+``_RECENT_PAYLOADS`` accepted from its robot is dropped
+(``stats.overlap_duplicates``). The routes are not ordered with each other,
+so a robot's states can arrive out of order; the firmware's
+``NeighbourTable`` orders them by stamp.
 
 Back-pressure. The queue is unbounded: drain it (``poll`` or ``wait``) at
 least once per exchange, or states pile up in memory.
@@ -58,6 +61,7 @@ from __future__ import annotations
 import math
 import queue
 import time
+from collections import deque
 from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass
 from types import TracebackType
@@ -95,6 +99,7 @@ DEFAULT_CELL_SIZE_M = 2.0
 """Cell side of the state keys when none is given (the default scenario's ``L_max``)."""
 
 _KEY_CACHE_SIZE = 4096  # state keys whose robot id is remembered (cells x robots seen)
+_RECENT_PAYLOADS = 4  # per robot: a state can come by up to three routes, in any order
 
 
 @dataclass
@@ -177,7 +182,7 @@ class NeighbourLink:
         self._congestion = zenoh.CongestionControl.BLOCK if self.reliable else zenoh.CongestionControl.DROP
         self._publishers: dict[Cell, zenoh.Publisher] = {}
         self._inbox: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
-        self._last_payload: dict[int, bytes] = {}
+        self._recent_payloads: dict[int, deque[bytes]] = {}
         self._key_ids: dict[str, int] = {}
         self._ready_token: zenoh.LivelinessToken | None = None
         self._closed = False
@@ -318,14 +323,17 @@ class NeighbourLink:
             if robot_id == self.robot_id:  # a second robot with our id
                 self.stats.duplicate_id += 1
                 return
-            if payload == self._last_payload.get(robot_id):
+            recent = self._recent_payloads.get(robot_id)
+            if recent is not None and payload in recent:
                 self.stats.overlap_duplicates += 1  # the same state through a second route
                 return
             state = unpack_state(payload, expected_robot_id=robot_id)
         except NeighbourProtocolError:
             self.stats.bad_payloads += 1
             return
-        self._last_payload[robot_id] = payload
+        if recent is None:
+            recent = self._recent_payloads[robot_id] = deque(maxlen=_RECENT_PAYLOADS)
+        recent.append(payload)
         self.stats.received += 1
         out.append(state)
 

@@ -21,6 +21,11 @@ The rules (README, "Scale"):
   cell. A robot entering the 3x3 cells from outside is more than ``L_max``
   away, where its state adds no row to the law, so when it is first taken
   into account changes nothing.
+- States of one robot can arrive out of order: each subscription (a cell,
+  a partner) is its own route. A state older than the newest one seen of
+  its robot is late: it is slotted into the history by its stamp (lockstep
+  may need it), or dropped when the robot is no longer held, and never
+  decides whether the robot left the area (``late_states`` counts them).
 """
 
 from __future__ import annotations
@@ -54,8 +59,10 @@ class NeighbourTable:
         self.watched_cells: frozenset[Cell] | None = None  # None: the whole fleet (the start)
         self.dead: set[int] = set()
         self._history: dict[int, deque[NeighbourState]] = {}
+        self._newest_ns: dict[int, int] = {}  # per robot, the newest stamp ever stored (held or not)
         self._picked_for: int | None = None
         self._picked: dict[int, NeighbourState] = {}
+        self.late_states = 0
 
     @property
     def robots(self) -> list[int]:
@@ -72,6 +79,11 @@ class NeighbourTable:
             j = s.robot_id
             if j not in self.peers:
                 continue
+            newest_ns = self._newest_ns.get(j)
+            if newest_ns is not None and s.stamp_ns <= newest_ns:
+                self._store_late(s)
+                continue
+            self._newest_ns[j] = s.stamp_ns
             if watched is not None and j not in partners and self._cell(s) not in watched:
                 self._history.pop(j, None)  # it left the watched area
                 continue
@@ -79,6 +91,16 @@ class NeighbourTable:
             if history is None:
                 history = self._history[j] = deque(maxlen=HISTORY)
             history.append(s)
+
+    def _store_late(self, s: NeighbourState) -> None:
+        """A state that arrived after a newer one of its robot: keep the history in stamp order."""
+        self.late_states += 1
+        history = self._history.get(s.robot_id)
+        if history is None or any(h.stamp_ns == s.stamp_ns for h in history):
+            return  # forgotten robot (a late state must not bring it back), or a repeat
+        ordered = sorted([*history, s], key=lambda h: h.stamp_ns)
+        history.clear()
+        history.extend(ordered[-HISTORY:])
 
     def watch(self, own_cell: Cell, partners: Iterable[int]) -> list[Cell]:
         """This firmware is in ``own_cell`` now: the cells to watch; robots outside them are forgotten."""

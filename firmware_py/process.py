@@ -276,6 +276,7 @@ class FirmwareProcess:
             "bad_payloads": self.link.stats.bad_payloads,
             "neighbour_link": dataclasses.asdict(self.link.stats),
             "robots_watched_at_end": self.neighbours.robots,
+            "late_neighbour_states": self.neighbours.late_states,
             "non_finite_outputs": self.core.non_finite_outputs,
             "output_digest": self.core.output_digest,
             "neighbours_given_up": sorted(self.neighbours.dead),

@@ -76,3 +76,21 @@ def test_states_of_unknown_robots_are_ignored() -> None:
     t = table_at(0.5)
     t.store([state(9, 0, 0.5)])  # not a peer (e.g. a stray id)
     assert t.robots == []
+
+
+def test_a_state_that_arrives_after_a_newer_one_is_ordered_by_its_stamp() -> None:
+    """Two routes (cell keys, partner key) are not ordered with each other."""
+    t = table_at(0.5)
+    t.store([state(1, 0, 1.0), state(1, 10, 1.2), state(1, 5, 1.1), state(1, 10, 1.2)])
+    assert t.late_states == 2  # tick 5 after 10, and 10 again
+    assert t.latest()[1].tick == 10  # real time uses the newest, not the last to arrive
+    assert t.pick(7 * 2_000_000)[1].tick == 5  # lockstep still finds the state it needs
+    assert t.missing(10 * 2_000_000) == []
+
+
+def test_a_late_state_does_not_bring_back_a_robot_that_left() -> None:
+    t = table_at(0.5)
+    t.store([state(1, 0, 1.0), state(1, 10, 30.0)])  # robot 1 left the watched area at tick 10
+    assert t.robots == []
+    t.store([state(1, 5, 1.5)])  # its tick-5 state, from inside the area, comes in late
+    assert t.robots == [] and t.awaited() == [] and t.late_states == 1

@@ -274,5 +274,6 @@ def test_watch_area_delivers_the_cells_around_and_the_partners_only(fleet):
     time.sleep(0.3)
     got += watcher.poll()
     assert [(s.robot_id, s.tick) for s in got if s.robot_id == 1] == [(1, 2), (1, 3), (1, 4)]
-    assert [(s.robot_id, s.tick) for s in got if s.robot_id == 2] == [(2, 1), (2, 6)]
+    # Robot 2 comes by two routes (its partner key, the cells' keys), not ordered with each other.
+    assert sorted((s.robot_id, s.tick) for s in got if s.robot_id == 2) == [(2, 1), (2, 6)]
     assert watcher.stats.overlap_duplicates == 2  # (old cell's key; new cell's key by partner and by cell)
