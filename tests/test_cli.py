@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import tomllib
@@ -66,6 +67,9 @@ def test_bench_prints_every_figure_and_restores_the_firmware_step(capsys) -> Non
     for line in ("firmware step time", "per-tick breakdown", "in-process real-time factor",
                  "ceiling, the same run with firmware steps that cost nothing"):
         assert line in out
+    for kind in ("fuzzy_dsc", "dsc_nonadaptive", "desai_lpsi"):  # each timed in its own closed loop
+        leader, follower = re.search(rf"{kind} +leader +([0-9.]+) us +follower +([0-9.]+) us", out).groups()
+        assert float(leader) > 0.0 and float(follower) > 0.0
     assert FirmwareCore.step is step  # the instrumented and the free runs put the real step back
 
 

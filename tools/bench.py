@@ -2,7 +2,8 @@
 
     python -m tools.bench [--duration S] [--scenario FILE]
 
-Prints (1) the time of one firmware step per controller kind, (2) a
+Prints (1) the time of one firmware step per controller kind, timed inside
+the closed loop of a short in-process run, (2) a
 per-tick breakdown of an instrumented in-process run (plant, CAN frames
 through codec and driver emulation, control), (3) the real-time factor of
 a clean, uninstrumented in-process run of the whole scenario, and (4) the
@@ -77,25 +78,33 @@ def run_without_control(scenario: Scenario) -> float:
         FirmwareCore.step = original  # type: ignore[method-assign]
 
 
-def controller_step_us(scenario: Scenario, kind: ControllerKind, calls: int = 3000) -> tuple[float, float]:
-    """Mean step time [us] of the leader's and of follower 1's firmware for ``kind``."""
-    from hil.fleet import firmware_config
+def controller_step_us(scenario: Scenario, kind: ControllerKind, duration_s: float) -> tuple[float, float]:
+    """Mean ``FirmwareCore.step`` time [us] of the leader and of a follower, inside the closed loop.
 
-    s = scenario.with_overrides(controller=kind)
-    cores = [FirmwareCore(firmware_config(s, k)) for k in range(s.robot_count)]
-    published = {k: c.initial_state() for k, c in enumerate(cores)}
-    from firmware_py.firmware import WheelFeedbackSample
+    Timed in an in-process run of ``duration_s`` with controller ``kind``:
+    the steps see real feedback and fresh neighbours, and share the caches
+    with the plant and the other firmware as in a run (a step repeated on
+    its own with the same input runs faster and, once the neighbours go
+    stale, takes the law's parent-lost path).
+    """
+    per_robot: dict[int, list[int]] = defaultdict(list)
+    original = FirmwareCore.step
 
-    results = []
-    for k in (0, 1):
-        core = cores[k]
-        start = time.perf_counter()
-        for tick in range(calls):
-            # Wheels turning at ~4 rad/s: 40960 counts/rev * 4/2pi * 2 ms ~ 52 counts per tick.
-            core.step(tick, tick * s.period_ns * 1e-9, WheelFeedbackSample(52 * tick, 50 * tick, 0.3, 0.28),
-                      published)
-        results.append((time.perf_counter() - start) / calls * 1e6)
-    return results[0], results[1]
+    def timed(core: FirmwareCore, *args: Any, **kwargs: Any) -> FirmwareOutput:
+        start = time.perf_counter_ns()
+        try:
+            return original(core, *args, **kwargs)
+        finally:
+            per_robot[core.config.robot_id].append(time.perf_counter_ns() - start)
+
+    FirmwareCore.step = timed  # type: ignore[method-assign, assignment]
+    try:
+        run_inprocess(scenario.with_overrides(controller=kind, duration_s=duration_s), progress=False)
+    finally:
+        FirmwareCore.step = original  # type: ignore[method-assign]
+    leader = per_robot[0]
+    followers = [dt for k, times in per_robot.items() if k != 0 for dt in times]
+    return sum(leader) / len(leader) / 1e3, sum(followers) / len(followers) / 1e3
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,9 +120,10 @@ def main(argv: list[str] | None = None) -> int:
         scenario = scenario.with_overrides(duration_s=args.duration)
     print(f"scenario {scenario.name}: {scenario.robot_count} robots, {scenario.control_rate_hz:.0f} Hz, "
           f"{scenario.duration_s:.0f} s")
-    print("\nfirmware step time (FirmwareCore.step: estimator, neighbours, law), mean of 3000 calls:")
+    print(f"\nfirmware step time (FirmwareCore.step: estimator, neighbours, law), mean over an in-process "
+          f"run of {args.breakdown_s:g} s, timer included:")
     for kind in ControllerKind:
-        leader, follower = controller_step_us(scenario, kind)
+        leader, follower = controller_step_us(scenario, kind, args.breakdown_s)
         print(f"  {kind.value:16s} leader {leader:6.1f} us   follower {follower:6.1f} us")
 
     totals: dict[str, float] = defaultdict(float)
