@@ -104,6 +104,9 @@ def comparison_table(results: list[RunFigures]) -> str:
             f"| {_worst([r.collision_min_m for r in rows], pick=min, digits=3)} "
             f"| {saturated}{' %' if saturated != '-' else ''} | {sum(flips) if flips else '-'} |"
         )
+    if any(r.max_distance_error_m is None or r.saturated_fraction is None for r in results):
+        lines.append(f"\n-: not evaluated, the runs ended before the window (after {SETTLE_S:g} s, "
+                     f"after {SATURATION_GRACE_S:g} s); a run with an objective not evaluated does not pass.")
     return "\n".join(lines)
 
 

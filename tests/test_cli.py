@@ -123,6 +123,7 @@ def test_compare_require_pass_fails_when_a_run_fails(capsys) -> None:  # noqa: A
     # 0.5 s is too short to judge the formation objective: no run passes.
     args = ["compare", "--seeds", "1", "--duration", "0.5", "--jobs", "1"]
     assert main(args) == 0
+    assert "-: not evaluated, the runs ended before the window" in capsys.readouterr().out
     assert main([*args, "--require-pass"]) == 1
     capsys.readouterr()
     with pytest.raises(SystemExit) as refused:  # compare runs every controller: no --controller
