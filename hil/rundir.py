@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
 from importlib import metadata
 from pathlib import Path
@@ -28,7 +29,7 @@ from plant.simulator import truth_columns
 _PACKAGES = ("formation-sil", "numpy", "scipy", "python-can", "cantools", "eclipse-zenoh",
              "pymavlink", "matplotlib")
 
-RUN_FILES = ("summary.json", "truth.csv", "scenario.toml", "report.md")
+RUN_FILES = ("summary.json", "truth.csv", ".truth.csv.partial", "scenario.toml", "report.md")
 PLOT_NAMES = ("trajectories.png", "distances.png", "bearing_errors.png", "wheels.png", "timing.png")
 # What the rig writes in its subdirectories (launcher, plant, firmware, CAN medium or recorder).
 _RIG_FILES = {"can": ("*.log", "bus_stats.json", "bus_stats.json.tmp*", ".medium-port"),
@@ -52,9 +53,15 @@ def package_versions() -> dict[str, str]:
 
 
 def write_truth_csv(path: Path, columns: list[str], truth: np.ndarray) -> None:
-    """``truth.csv``: a header, then one row per plant tick, full double precision."""
+    """``truth.csv``: a header, then one row per plant tick, full double precision.
+
+    Written to a temporary file first and renamed: a process stopped while
+    writing leaves no ``truth.csv`` or a whole one, never a truncated one.
+    """
     header = ",".join(columns)
-    np.savetxt(path, truth, delimiter=",", header=header, comments="", fmt="%.17g")
+    partial = path.with_name(f".{path.name}.partial")
+    np.savetxt(partial, truth, delimiter=",", header=header, comments="", fmt="%.17g")
+    os.replace(partial, path)
 
 
 def read_truth_csv(path: Path) -> tuple[list[str], np.ndarray]:

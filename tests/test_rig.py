@@ -173,3 +173,45 @@ def test_spatial_subscriptions_receive_only_neighbours_and_stay_exact(tmp_path) 
     assert received[7] <= 2 * exchanges + 2 * 7
     assert received[0] <= 3 * exchanges + 2 * 7
     assert all(r["neighbours_given_up"] == [] for r in robots.values())
+
+
+def _processes_naming(text: str) -> list[int]:
+    """Pids of the processes whose command line holds ``text`` (the rig's children name the run dir)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if text in cmdline:
+                pids.append(int(entry.name))
+    return pids
+
+
+def test_ctrl_c_stops_every_process_keeps_what_ran_and_exits_130(tmp_path, started_processes) -> None:  # noqa: ANN001
+    import json
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    launcher = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--duration", "60", "--out", str(out),
+                                 "--quiet", "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    started_processes.append(launcher)
+    plant_log = out / "logs" / "plant.log"
+    deadline = time.monotonic() + 60
+    while not (plant_log.exists() and plant_log.read_text().count("PROGRESS") >= 2):
+        assert launcher.poll() is None and time.monotonic() < deadline, "the rig did not start"
+        time.sleep(0.2)
+    assert _processes_naming(str(out))  # the children are running
+    launcher.send_signal(signal.SIGINT)  # what Ctrl-C sends the launcher
+    _stdout, err = launcher.communicate(timeout=60)
+    assert launcher.returncode == 130, err
+    assert "interrupted" in err
+    assert _processes_naming(str(out)) == []  # every process the launcher started is gone
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ended"] == "interrupted" and summary["all_pass"] is False
+    assert 0 < summary["simulated_s"] < 60
+    assert "did not complete (interrupted)" in (out / "report.md").read_text()
+    assert not (out / ".truth.csv.partial").exists()

@@ -227,13 +227,14 @@ with open_client(int(sys.argv[1])) as session, NeighbourLink(session, 9, reliabl
             link.publish(replace(state, robot_id=9))
             echoed += 1
     print("done", link.stats.received, link.stats.bad_payloads, flush=True)
+    sys.stdin.readline()  # the parent has every echo: closing the session sooner could drop the last puts
 """
 
 
 def test_states_cross_processes(router, client, started_processes):
     count = 500
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(router.port), str(count)], cwd=REPO,
-                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     started_processes.append(child)
     session = client()
     with NeighbourLink(session, 0, reliable=True) as link:
@@ -246,7 +247,7 @@ def test_states_cross_processes(router, client, started_processes):
         echoes = collect(link, count)
         assert [pack_state(s)[2:] for s in echoes] == [pack_state(s)[2:] for s in sent]  # all but the id
         assert {s.robot_id for s in echoes} == {9}
-        out, err = child.communicate(timeout=WAIT_S)
+        out, err = child.communicate("bye\n", timeout=WAIT_S)
     assert child.returncode == 0, err
     assert out.split() == ["done", str(count), "0"]
 
