@@ -76,10 +76,10 @@ def _progress(label: str, done: int, total: int, start: float) -> None:
 
 
 def _worst(values: Sequence[float | None], pick: Callable[[list[float]], float] = max, scale: float = 1.0,
-           digits: int = 4) -> str:
-    """The worst of the evaluated values, or "-" when no run reached the window."""
+           digits: int = 4, unit: str = "", missing: str = "-") -> str:
+    """The worst of the evaluated values with its ``unit``, or ``missing`` when no run reached the window."""
     evaluated = [v for v in values if v is not None]
-    return f"{scale * pick(evaluated):.{digits}f}" if evaluated else "-"
+    return f"{scale * pick(evaluated):.{digits}f}{unit}" if evaluated else missing
 
 
 def comparison_table(results: list[RunFigures]) -> str:
@@ -94,7 +94,6 @@ def comparison_table(results: list[RunFigures]) -> str:
         rows = [r for r in results if r.controller == kind.value]
         if not rows:
             continue
-        saturated = _worst([r.saturated_fraction for r in rows], scale=100.0, digits=2)
         flips = [r.flips for r in rows if r.flips is not None]
         lines.append(
             f"| {kind.value} | {len(rows)} | {sum(r.all_pass for r in rows)}/{len(rows)} "
@@ -102,7 +101,8 @@ def comparison_table(results: list[RunFigures]) -> str:
             f"| {_worst([r.max_bearing_error_rad for r in rows])} "
             f"| {min(r.connectivity_margin_m for r in rows):.3f} "
             f"| {_worst([r.collision_min_m for r in rows], pick=min, digits=3)} "
-            f"| {saturated}{' %' if saturated != '-' else ''} | {sum(flips) if flips else '-'} |"
+            f"| {_worst([r.saturated_fraction for r in rows], scale=100.0, digits=2, unit=' %')} "
+            f"| {sum(flips) if flips else '-'} |"
         )
     if any(r.max_distance_error_m is None or r.saturated_fraction is None for r in results):
         lines.append(f"\n-: not evaluated, the runs ended before the window (after {SETTLE_S:g} s, "
@@ -124,7 +124,6 @@ def distribution_text(results: list[RunFigures]) -> str:
     lines += [
         f"worst connectivity margin [m]: {min(r.connectivity_margin_m for r in results):.3f}",
         f"max saturated fraction after {SATURATION_GRACE_S:g} s: "
-        + (f"{s} %" if (s := _worst([r.saturated_fraction for r in results], scale=100.0, digits=2)) != "-"
-           else "not evaluated"),
+        + _worst([r.saturated_fraction for r in results], scale=100.0, digits=2, unit=" %", missing="not evaluated"),
     ]
     return "\n".join(lines)

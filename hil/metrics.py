@@ -134,11 +134,10 @@ def evaluate(scenario: Scenario, truth: np.ndarray) -> dict[str, Any]:
             steady: dict[str, float | None] = dict.fromkeys(
                 ("steady_max_distance_error_m", "steady_max_bearing_error_rad", "steady_rms_distance_error_m"))
             if settled:
-                steady = {"steady_max_distance_error_m": float(np.abs(e_l[settle]).max()),
-                          "steady_max_bearing_error_rad": float(np.abs(e_phi[settle]).max()),
+                max_l, max_phi = float(np.abs(e_l[settle]).max()), float(np.abs(e_phi[settle]).max())
+                steady = {"steady_max_distance_error_m": max_l, "steady_max_bearing_error_rad": max_phi,
                           "steady_rms_distance_error_m": float(np.sqrt(np.mean(e_l[settle] ** 2)))}
-                worst_l = max(worst_l, steady["steady_max_distance_error_m"] or 0.0)
-                worst_phi = max(worst_phi, steady["steady_max_bearing_error_rad"] or 0.0)
+                worst_l, worst_phi = max(worst_l, max_l), max(worst_phi, max_phi)
             edge.update({
                 "i": child, "j": parent, "l_d_m": target.l_d_m,
                 "phi_d_rad": float(_wrap(np.array(target.bearing_rad + scenario.formation_heading_rad))),
@@ -189,12 +188,12 @@ def voltage_figures(scenario: Scenario, view: TruthView) -> dict[str, Any]:
     limit = scenario.nominal.bus_voltage_v
     late = view.t >= SATURATION_GRACE_S
     u = view.u[late]
-    at_limit = np.abs(u) >= limit * (1 - 1e-9)
-    du = np.abs(np.diff(u, axis=0))
-    flips = (at_limit[1:] & at_limit[:-1] & (np.sign(u[1:]) != np.sign(u[:-1])))
     if not u.size:
         return {"after_s": SATURATION_GRACE_S, "window_ticks": 0, "saturated_fraction": None,
                 "limit_to_limit_flips": None, "step_p99_v": None, "step_max_v": None}
+    at_limit = np.abs(u) >= limit * (1 - 1e-9)
+    du = np.abs(np.diff(u, axis=0))
+    flips = (at_limit[1:] & at_limit[:-1] & (np.sign(u[1:]) != np.sign(u[:-1])))
     return {
         "after_s": SATURATION_GRACE_S,
         "window_ticks": int(late.sum()),

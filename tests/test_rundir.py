@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from hil.inprocess import RunRecord, run_inprocess
@@ -16,6 +15,7 @@ from hil.rundir import (
     read_truth_csv,
     reevaluate_run_directory,
     write_run_directory,
+    write_truth_csv,
 )
 from hil.scenario import load_scenario
 
@@ -112,7 +112,7 @@ def test_report_re_evaluates_and_rewrites_summary_json(tmp_path, short_record) -
     # Push follower 1 onto the leader at the last tick: the re-evaluation must see it.
     columns, truth = read_truth_csv(tmp_path / "truth.csv")
     truth[-1, 10:13] = truth[-1, 1:4]
-    np.savetxt(tmp_path / "truth.csv", truth, delimiter=",", header=",".join(columns), comments="", fmt="%.17g")
+    write_truth_csv(tmp_path / "truth.csv", columns, truth)
     assert main(["report", str(tmp_path), "--no-plots", "--require-pass"]) == 1
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert written["objectives"]["i_connectivity"]["pass"] is True  # 1-0 is a formation edge
