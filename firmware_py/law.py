@@ -309,6 +309,7 @@ class DscWheelLevels:
     def __init__(self, geometry: DriveGeometry, motor: MotorNominal, gains: DscGains) -> None:
         self._rw = 0.5 * geometry.wheel_radius_m / geometry.half_axle_m
         self._motor = motor
+        self._nkt, self._nke = motor.wheel_torque_per_amp, motor.wheel_emf_per_rad_s  # N K_T, N K_E
         self._gains = gains
         self._basis = GaussianGridBasis(
             [gains.fuzzy_speed_centres_rad_s, gains.fuzzy_speed_centres_rad_s],
@@ -346,7 +347,10 @@ class DscWheelLevels:
         self._cached_dt = dt_s
         self._beta_a = -math.expm1(-dt_s / g.iota_alpha_s)
         self._beta_i = -math.expm1(-dt_s / g.iota_current_s)
-        self._leak = np.array([1.0 - dt_s * g.xi_w * g.sigma_w] * 2 + [1.0 - dt_s * g.xi_k * g.sigma_k] * 2)
+        # Leak factors in the weights' own shape: an in-place product without broadcasting.
+        self._leak = np.tile([1.0 - dt_s * g.xi_w * g.sigma_w] * 2 + [1.0 - dt_s * g.xi_k * g.sigma_k] * 2,
+                             (self._basis.size, 1))
+        self._inv_iota_current = 1.0 / g.iota_current_s
         self._rate_w = dt_s * g.xi_w
         self._rate_k = dt_s * g.xi_k
 
@@ -368,7 +372,7 @@ class DscWheelLevels:
         gains, motor = self._gains, self._motor
         if dt_s != self._cached_dt:
             self._discretise(dt_s)
-        nkt = motor.wheel_torque_per_amp
+        nkt, nke = self._nkt, self._nke
         a_r, a_l = command.alpha_right, command.alpha_left
         if not self._started:
             self._abar_r, self._abar_l = a_r, a_l
@@ -391,10 +395,10 @@ class DscWheelLevels:
         u_l = -gains.k4 * z4_l - nkt * z3_l - k_l
         if gains.feedforward:
             # Nominal R_a ibar + N K_E v + L ibar', with ibar' from the DSC filter.
-            inv_iota = 1.0 / gains.iota_current_s
-            u_r += (motor.resistance_ohm * self._ibar_r + motor.wheel_emf_per_rad_s * v_r
+            inv_iota = self._inv_iota_current
+            u_r += (motor.resistance_ohm * self._ibar_r + nke * v_r
                     + motor.inductance_h * (iv_r - self._ibar_r) * inv_iota)
-            u_l += (motor.resistance_ohm * self._ibar_l + motor.wheel_emf_per_rad_s * v_l
+            u_l += (motor.resistance_ohm * self._ibar_l + nke * v_l
                     + motor.inductance_h * (iv_l - self._ibar_l) * inv_iota)
         bus = motor.bus_voltage_v
         sat_r, sat_l = not abs(u_r) < bus, not abs(u_l) < bus

@@ -70,7 +70,7 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
         if tick % every == 0:
             # Exchange tick: the states reach the others for the next ticks (lockstep's schedule).
             published.update({k: core.published_state() for k, core in enumerate(cores)})
-        truth[tick] = plant.truth_row(applied)
+        plant.truth_row(applied, out=truth[tick])
         plant.step(applied)
         if tick % 500 == 0:
             bar.update(t_s)

@@ -92,7 +92,8 @@ class DriverPair:
         if expired or not self._enabled:
             return 0.0, 0.0
         limit = self._config.bus_voltage_v
-        return tuple(max(-limit, min(limit, v)) for v in self._command)  # type: ignore[return-value]
+        right, left = self._command
+        return max(-limit, min(limit, right)), max(-limit, min(limit, left))
 
     def feedback_frames(self, counts: list[int], currents_a: list[float]) -> tuple[Frame, Frame]:
         """Encoder and current frames of both wheels (counts wrap to int32 on the wire)."""

@@ -86,14 +86,30 @@ class FleetDynamics:
         self._coriolis = np.array([p.coriolis_coefficient for p in params])
         self._half_r = np.array([0.5 * p.wheel_radius_m for p in params])
         self._yaw_per_wheel = np.array([0.5 * p.wheel_radius_m / p.half_axle_m for p in params])
+        # The hot path (step) in few numpy calls, since each costs about a microsecond
+        # whatever its size: everything linear in (z, u, u_d, F_d) is one product ...
+        self._free = np.hstack([self._phi, self._gamma_voltage, -self._gamma_voltage, -self._gamma_torque])
+        # ... wheel velocities and angles are picked from the flat state by index ...
+        self._vel = np.array([size * k + i for k in range(n) for i in (2, 3)])
+        self._angle = self._vel - 2
+        self._swap = np.arange(2 * n) ^ 1  # (v_r, v_l) -> (v_l, v_r) per robot
+        self._gamma_torque_vel = self._gamma_torque[self._vel]
+        # ... and the Coriolis torque (-w_c v_l, w_c v_r), w_c = c (r/2R) (v_r - v_l), is
+        # (S v) * v[swap] with S carrying the coefficient and the signs.
+        yaw_coef = self._coriolis * self._yaw_per_wheel
+        self._coriolis_rows = np.zeros((2 * n, 2 * n))
+        for k in range(n):
+            self._coriolis_rows[2 * k, 2 * k:2 * k + 2] = (-yaw_coef[k], yaw_coef[k])
+            self._coriolis_rows[2 * k + 1, 2 * k:2 * k + 2] = (yaw_coef[k], -yaw_coef[k])
+        # Arc length and heading change from the wheel angle increments, both at once.
+        self._arc = np.zeros((2 * n, 2 * n))
+        for k in range(n):
+            self._arc[k, 2 * k:2 * k + 2] = self._half_r[k]
+            self._arc[n + k, 2 * k:2 * k + 2] = (self._yaw_per_wheel[k], -self._yaw_per_wheel[k])
 
-    def _wheel_torque(self, v: np.ndarray, torque_dist: np.ndarray) -> np.ndarray:
-        """Held wheel torque ``-A(q') v - F_d`` [N m], shape (n, 2)."""
-        omega_c = self._coriolis * self._yaw_per_wheel * (v[:, 0] - v[:, 1])
-        torque = -torque_dist.copy()
-        torque[:, 0] -= omega_c * v[:, 1]
-        torque[:, 1] += omega_c * v[:, 0]
-        return torque
+    def _coriolis_torque(self, v: np.ndarray) -> np.ndarray:
+        """Coriolis part of ``-A(q') v`` [N m] for flat wheel velocities ``(v_r, v_l)`` per robot."""
+        return (self._coriolis_rows @ v) * v[self._swap]
 
     def step(
         self,
@@ -121,18 +137,19 @@ class FleetDynamics:
         (pose, z) after one period, new arrays.
         """
         flat = z.ravel()
-        free = self._phi @ flat + self._gamma_voltage @ (voltage - voltage_dist).ravel()
-        predicted = free + self._gamma_torque @ self._wheel_torque(z[:, VEL], torque_dist).ravel()
-        v_mid = 0.5 * (z[:, VEL] + predicted.reshape(z.shape)[:, VEL])
-        z_next = (free + self._gamma_torque @ self._wheel_torque(v_mid, torque_dist).ravel()).reshape(z.shape)
-        dphi = z_next[:, PHI] - z[:, PHI]
-        ds = self._half_r * (dphi[:, 0] + dphi[:, 1])
-        dtheta = self._yaw_per_wheel * (dphi[:, 0] - dphi[:, 1])
+        n = self.count
+        free = self._free @ np.concatenate((flat, voltage.ravel(), voltage_dist.ravel(), torque_dist.ravel()))
+        v0 = flat[self._vel]
+        v_predicted = free[self._vel] + self._gamma_torque_vel @ self._coriolis_torque(v0)
+        z_next = free + self._gamma_torque @ self._coriolis_torque(0.5 * (v0 + v_predicted))
+        ds_dtheta = self._arc @ (z_next[self._angle] - flat[self._angle])
+        ds, dtheta = ds_dtheta[:n], ds_dtheta[n:]
         half = 0.5 * dtheta
-        chord = ds * np.sinc(half / np.pi)  # numpy's sinc is sin(pi x)/(pi x)
+        # Exact arc: chord = ds sin(half)/half (-> ds as half -> 0).
+        sinc = np.divide(np.sin(half), half, out=np.ones(n), where=half != 0.0)
         heading = pose[:, 2] + half
         pose_next = np.empty_like(pose)
-        pose_next[:, 0] = pose[:, 0] + chord * np.cos(heading)
-        pose_next[:, 1] = pose[:, 1] + chord * np.sin(heading)
+        pose_next[:, 0] = pose[:, 0] + ds * sinc * np.cos(heading)
+        pose_next[:, 1] = pose[:, 1] + ds * sinc * np.sin(heading)
         pose_next[:, 2] = np.remainder(pose[:, 2] + dtheta + np.pi, 2.0 * np.pi) - np.pi
-        return pose_next, z_next
+        return pose_next, z_next.reshape(z.shape)

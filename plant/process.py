@@ -117,7 +117,7 @@ class PlantRig:
         t0 = monotonic_ns()
         for k, driver in enumerate(self.drivers):
             self.applied[k] = driver.output(now_ns)
-        self.truth[tick] = self.plant.truth_row(self.applied)
+        self.plant.truth_row(self.applied, out=self.truth[tick])
         self.plant.step(self.applied)
         self.physics.add(monotonic_ns() - t0 + self.physics_ns)
         self.done = tick + 1

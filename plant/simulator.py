@@ -7,7 +7,7 @@ so both produce the same ground truth for the same seed.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -19,8 +19,7 @@ from plant.sensors import CurrentSensorModel, EncoderModel
 _DISTURBANCE_BLOCK = 1000  # ticks of disturbance evaluated at once
 
 
-@dataclass(frozen=True, slots=True)
-class SensorSample:
+class SensorSample(NamedTuple):
     """What the drivers measure at one tick: counts (n, 2) int64 and currents (n, 2) [A]."""
 
     encoder_counts: np.ndarray
@@ -77,12 +76,19 @@ class PlantSimulator:
         return SensorSample(self._encoders.counts(self.wheels[:, PHI]),
                             self._current_sensor.measure(self.wheels[:, CUR]))
 
-    def truth_row(self, applied_v: np.ndarray) -> np.ndarray:
-        """One ``truth.csv`` row: time, then per robot pose, wheel speeds, currents, voltages."""
-        per_robot = np.concatenate(
-            [self.pose, self.wheels[:, VEL], self.wheels[:, CUR], applied_v], axis=1
-        )
-        return np.concatenate([[self.time_s], per_robot.ravel()])
+    def truth_row(self, applied_v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """One ``truth.csv`` row: time, then per robot pose, wheel speeds, currents, voltages.
+
+        ``out`` (shape ``(1 + 9 n,)``), if given, receives the row (a row of the
+        run's truth array, say) and is returned.
+        """
+        row = np.empty(1 + 9 * self.count) if out is None else out
+        row[0] = self.time_s
+        per_robot = row[1:].reshape(self.count, 9)
+        per_robot[:, 0:3] = self.pose
+        per_robot[:, 3:7] = self.wheels[:, VEL.start:CUR.stop]  # speeds then currents, adjacent
+        per_robot[:, 7:9] = applied_v
+        return row
 
     def _disturbances_now(self) -> tuple[np.ndarray, np.ndarray]:
         """``F_d`` and ``u_d`` at this tick's midpoint, evaluated a block of ticks at a time."""

@@ -113,3 +113,16 @@ def test_encoders_quantise_and_current_sensor_uses_its_own_generator() -> None:
     m1 = s1.measure(x)
     assert np.array_equal(m1, s2.measure(x))
     assert np.allclose(np.round(m1 / 0.01) * 0.01, m1)
+
+
+def test_current_noise_drawn_in_blocks_is_the_one_draw_per_measurement_sequence() -> None:
+    """Block draws are an optimisation only: every measurement gets the values a draw of
+    its own would have given, across block boundaries and whatever the shapes."""
+    sensor = CurrentSensorModel(0.001, 0.02, np.random.default_rng(11))
+    reference = np.random.default_rng(11)
+    currents = np.linspace(-1.0, 1.0, 10).reshape(5, 2)
+    for k in range(CurrentSensorModel._NOISE_BLOCK // 7 + 3):
+        shape = (5, 2) if k % 3 else (1, 3)
+        x = currents.ravel()[: math.prod(shape)].reshape(shape)
+        expected = np.round((x + 0.02 * reference.standard_normal(shape)) / 0.001) * 0.001
+        assert np.array_equal(sensor.measure(x), expected), k
