@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+import formation_sil_native
 from hil.inprocess import RunRecord
 from hil.metrics import evaluate
 from hil.scenario import Scenario, ScenarioError, load_scenario
@@ -170,6 +171,7 @@ def build_summary(record: RunRecord, ended: str = COMPLETED) -> dict[str, Any]:
         "simulated_s": simulated_s,
         "wall_s": record.wall_s,
         "real_time_factor": simulated_s / record.wall_s if record.wall_s > 0 else None,
+        "build": formation_sil_native.status(),  # compiled or pure Python: what wall_s was measured with
         "geometry": _geometry(s),
         "all_pass": bool(result["all_pass"]) and ended == COMPLETED,
         "objectives": result["objectives"],
@@ -368,7 +370,8 @@ def report_text(summary: dict[str, Any]) -> str:
     lines += [
         f"Simulated {summary['simulated_s']:.1f} s in {summary['wall_s']:.1f} s wall "
         f"({_fmt(summary['real_time_factor'], 2)}x real time), {summary['robots']} robots, "
-        f"{summary['control_rate_hz']:.0f} Hz control, {summary['exchange_rate_hz']:.0f} Hz exchange.",
+        f"{summary['control_rate_hz']:.0f} Hz control, {summary['exchange_rate_hz']:.0f} Hz exchange"
+        + (f"; firmware and drivers {summary['build']}." if "build" in summary else "."),
         "",
         "| objective | result | figure |",
         "|---|---|---|",

@@ -1,7 +1,4 @@
-"""Protocol definitions of the rig, each defined once; pure code, no I/O.
+# Compiled modules or their sources: decided before any of them is imported (formation_sil_native).
+import formation_sil_native
 
-- ``robot.dbc``: the CAN frames of one robot bus (the single source of truth);
-- :mod:`protocols.can_codec`: typed, strict codec compiled from that DBC;
-- :mod:`protocols.can_layout`: the DBC-to-``struct`` compiler under it;
-- :mod:`protocols.neighbour`: Zenoh key expressions and the neighbour-state schema.
-"""
+formation_sil_native.install()

@@ -9,19 +9,25 @@ through codec and driver emulation, control), (3) the real-time factor of
 a clean, uninstrumented in-process run of the whole scenario, and (4) the
 ceiling: the same run with every firmware step replaced by one that costs
 nothing (zero volts at once), i.e. the factor that no speed-up of the
-control law could exceed with this plant, CAN path and loop. Figures are
-wall-clock on this machine; compare ratios within one run, not across
-machines.
+control law could exceed with this plant, CAN path and loop, and (5) when
+this process runs the compiled build (``formation_sil_native``), the same
+whole-scenario run in a child process on the pure-Python sources, as the
+baseline of the same run. Figures are wall-clock on this machine; compare
+ratios within one run, not across machines.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable
 from typing import Any
 
+import formation_sil_native
 from firmware_py.can_frames import FirmwareFrames
 from firmware_py.controllers import ControllerKind
 from firmware_py.firmware import FirmwareCore, FirmwareOutput
@@ -114,12 +120,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, help="override the scenario duration [s]")
     parser.add_argument("--breakdown-s", type=float, default=5.0,
                         help="simulated seconds of the instrumented run (default 5)")
+    parser.add_argument("--factor-only", action="store_true",
+                        help="print only the whole-scenario factor (the pure-Python baseline run uses it)")
     args = parser.parse_args(argv)
     scenario = load_scenario(args.scenario)
     if args.duration:
         scenario = scenario.with_overrides(duration_s=args.duration)
+    if args.factor_only:
+        record = run_inprocess(scenario, progress=False)
+        print(f"{scenario.duration_s / record.wall_s:.3f} {record.wall_s / scenario.ticks * 1e6:.1f}")
+        return 0
+    build = formation_sil_native.status()
     print(f"scenario {scenario.name}: {scenario.robot_count} robots, {scenario.control_rate_hz:.0f} Hz, "
-          f"{scenario.duration_s:.0f} s")
+          f"{scenario.duration_s:.0f} s; build: {build}")
     print(f"\nfirmware step time (FirmwareCore.step: estimator, neighbours, law), mean over an in-process "
           f"run of {args.breakdown_s:g} s, timer included:")
     for kind in ControllerKind:
@@ -155,7 +168,21 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ceiling, the same run with firmware steps that cost nothing: {scenario.duration_s / free_wall:.2f}x "
           f"({free_wall / scenario.ticks * 1e6:.0f} us per tick for plant, CAN frames, loop and exchange; "
           f"target {TARGET_FACTOR:.0f}x)")
+    if build.startswith("compiled"):
+        pure_factor, pure_us = _pure_python_factor(args.scenario, args.duration)
+        print(f"baseline, the same run on the pure-Python sources (child process): {pure_factor:.2f}x "
+              f"({pure_us:.0f} us per tick); the compiled build is {rtf / pure_factor:.2f}x faster")
     return 0
+
+
+def _pure_python_factor(scenario: str | None, duration: float | None) -> tuple[float, float]:
+    """Whole-scenario factor and us per tick of the pure-Python build, measured in a child process."""
+    command = [sys.executable, "-m", "tools.bench", "--factor-only"]
+    command += ["--scenario", scenario] if scenario else []
+    command += ["--duration", str(duration)] if duration else []
+    env = {**os.environ, formation_sil_native.PURE_PYTHON_ENV: "1"}
+    out = subprocess.run(command, env=env, check=True, capture_output=True, text=True).stdout.split()
+    return float(out[0]), float(out[1])
 
 
 if __name__ == "__main__":
