@@ -90,8 +90,8 @@ class FleetDynamics:
         # whatever its size: everything linear in (z, u, u_d, F_d) is one product ...
         self._free = np.hstack([self._phi, self._gamma_voltage, -self._gamma_voltage, -self._gamma_torque])
         # ... wheel velocities and angles are picked from the flat state by index ...
-        self._vel = np.array([size * k + i for k in range(n) for i in (2, 3)])
-        self._angle = self._vel - 2
+        self._vel = np.array([size * k + i for k in range(n) for i in range(VEL.start, VEL.stop)])
+        self._angle = np.array([size * k + i for k in range(n) for i in range(PHI.start, PHI.stop)])
         self._swap = np.arange(2 * n) ^ 1  # (v_r, v_l) -> (v_l, v_r) per robot
         self._gamma_torque_vel = self._gamma_torque[self._vel]
         # ... and the Coriolis torque (-w_c v_l, w_c v_r), w_c = c (r/2R) (v_r - v_l), is

@@ -84,7 +84,8 @@ class PlantSimulator:
         """
         row = np.empty(1 + 9 * self.count) if out is None else out
         row[0] = self.time_s
-        per_robot = row[1:].reshape(self.count, 9)
+        per_robot = row[1:]
+        per_robot.shape = (self.count, 9)  # a view of the row, or an error (reshape could copy)
         per_robot[:, 0:3] = self.pose
         per_robot[:, 3:7] = self.wheels[:, VEL.start:CUR.stop]  # speeds then currents, adjacent
         per_robot[:, 7:9] = applied_v

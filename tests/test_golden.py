@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from hil.inprocess import run_inprocess
+from hil.rundir import read_truth_csv, write_truth_csv
 from hil.scenario import load_scenario
+from plant.simulator import truth_columns
 
 GOLDEN = Path(__file__).with_name("golden") / "default_seed1_first_second.csv"
 
@@ -24,7 +26,8 @@ def _sample() -> np.ndarray:
 
 
 def test_first_second_of_the_default_scenario_matches_the_golden_truth() -> None:
-    golden = np.loadtxt(GOLDEN, delimiter=",", skiprows=1)
+    columns, golden = read_truth_csv(GOLDEN)  # the run directory's truth.csv format
+    assert columns == truth_columns(5)
     sample = _sample()
     assert sample.shape == golden.shape
     # Loose enough for another CPU's last-bit rounding to flip a sensor quantisation step now
@@ -33,7 +36,5 @@ def test_first_second_of_the_default_scenario_matches_the_golden_truth() -> None
 
 
 if __name__ == "__main__":
-    from plant.simulator import truth_columns
-
-    np.savetxt(GOLDEN, _sample(), delimiter=",", header=",".join(truth_columns(5)), comments="", fmt="%.17g")
+    write_truth_csv(GOLDEN, truth_columns(5), _sample())
     print(f"wrote {GOLDEN}")
