@@ -8,6 +8,7 @@ import subprocess
 import sys
 import tomllib
 
+import formation_sil_native
 from hil.cli import main
 
 
@@ -67,6 +68,11 @@ def test_bench_prints_every_figure_and_restores_the_firmware_step(capsys) -> Non
     for line in ("firmware step time", "per-tick breakdown", "in-process real-time factor",
                  "ceiling, the same run with firmware steps that cost nothing"):
         assert line in out
+    build = re.search(r"; build: (.+)$", out, re.MULTILINE).group(1)
+    assert build == formation_sil_native.status()
+    if build.startswith("compiled"):  # then the pure-Python sources are the baseline of the same run
+        factor = re.search(r"pure-Python sources \(child process\): ([0-9.]+)x", out).group(1)
+        assert float(factor) > 0.0
     for kind in ("fuzzy_dsc", "dsc_nonadaptive", "desai_lpsi"):  # each timed in its own closed loop
         leader, follower = re.search(rf"{kind} +leader +([0-9.]+) us +follower +([0-9.]+) us", out).groups()
         assert float(leader) > 0.0 and float(follower) > 0.0
