@@ -4,15 +4,15 @@ The control law, the estimator and the CAN frame handling are plain Python
 (the sources are the reference, and what the tests read). ``setup.py``
 also compiles the modules in :data:`COMPILED` with mypyc, a well-kept
 compiler for type-annotated Python (it compiles mypy itself), which makes
-the in-process run about 1.6x faster; see the README. The compiled
+the in-process run about 1.5x faster; see the README. The compiled
 modules run the same code: the test suite passes against either build,
 and ``tests/test_native_build.py`` checks that both give the same ground
 truth bit for bit.
 
 A compiled module is used only if it was built from exactly the sources
 in the tree: at build time ``setup.py`` records the SHA-256 of every
-source of the compiled packages (and of the packages they import) in
-:data:`MANIFEST_NAME`; :func:`install`, called first thing by the
+source of the compiled packages (and of the packages they import, and of
+this file) in :data:`MANIFEST_NAME`; :func:`install`, called first thing by the
 packages that hold compiled modules, compares them. If a source changed
 since the build (an edit after ``pip install -e .``), if there is no
 manifest, or if ``FORMATION_SIL_PURE_PYTHON`` is set to anything but
@@ -67,12 +67,12 @@ def source_path(module: str, root: Path = ROOT) -> Path:
 
 
 def source_hashes(root: Path = ROOT) -> dict[str, str]:
-    """SHA-256 of every ``.py`` file of :data:`HASHED_PACKAGES`, by path relative to ``root``."""
-    hashes: dict[str, str] = {}
-    for package in HASHED_PACKAGES:
-        for path in sorted((root / package).glob("*.py")):
-            hashes[path.relative_to(root).as_posix()] = hashlib.sha256(path.read_bytes()).hexdigest()
-    return hashes
+    """SHA-256 of every ``.py`` file of :data:`HASHED_PACKAGES`, and of this file (which lists
+    what is compiled), by path relative to ``root``."""
+    paths = [path for package in HASHED_PACKAGES for path in sorted((root / package).glob("*.py"))]
+    paths.append(root / Path(__file__).name)
+    return {path.relative_to(root).as_posix(): hashlib.sha256(path.read_bytes()).hexdigest()
+            for path in paths if path.is_file()}
 
 
 def pure_python_requested() -> bool:
@@ -158,5 +158,5 @@ def install() -> str:
 
 
 def status() -> str:
-    """Which build this process runs, e.g. ``compiled (mypyc, 9 modules)`` or ``pure Python (why)``."""
+    """Which build this process runs, e.g. ``compiled (mypyc, 11 modules)`` or ``pure Python (why)``."""
     return install()

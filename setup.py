@@ -62,7 +62,11 @@ def compiled_extensions() -> list:
         print(f"formation-sil: mypyc not available ({error}); installing pure Python", file=sys.stderr)
         return []
     paths = [str(native.source_path(module, Path("."))) for module in native.COMPILED]
-    return mypycify(paths, opt_level="3")
+    try:
+        return mypycify(paths, opt_level="3")
+    except (Exception, SystemExit) as error:  # noqa: BLE001  (mypyc exits on a type error)
+        print(f"formation-sil: mypyc refused the sources ({error!r}); installing pure Python", file=sys.stderr)
+        return []
 
 
 setup(ext_modules=compiled_extensions(), cmdclass={"build_ext": OptionalBuildExt})

@@ -53,6 +53,17 @@ def test_an_edit_after_the_build_means_the_sources_run(tmp_path: Path, monkeypat
     assert "protocols/neighbour.py" in (native.check_build(tmp_path) or "")  # a deleted source too
 
 
+def test_a_change_to_the_list_of_compiled_modules_means_the_sources_run(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(native.PURE_PYTHON_ENV, raising=False)
+    listing = tmp_path / "formation_sil_native.py"
+    listing.write_text('COMPILED = ("firmware_py.law",)\n', encoding="utf-8")
+    _fake_build(tmp_path)
+    assert native.check_build(tmp_path) is None
+    listing.write_text('COMPILED = ("firmware_py.law", "plant.model")\n', encoding="utf-8")
+    assert "formation_sil_native.py" in (native.check_build(tmp_path) or "")
+
+
 @pytest.mark.parametrize("damage, expected", [
     ("manifest", "no valid formation_sil_native.json beside the compiled modules"),
     ("garbled", "no valid formation_sil_native.json beside the compiled modules"),
