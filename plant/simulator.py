@@ -26,6 +26,11 @@ class SensorSample(NamedTuple):
     currents_a: np.ndarray
 
 
+# One robot's fields in a truth row (after the time column), in truth_columns' order.
+_TRUTH_POSE, _TRUTH_SPEEDS_CURRENTS, _TRUTH_VOLTAGES = slice(0, 3), slice(3, 7), slice(7, 9)
+_TRUTH_PER_ROBOT = 9
+
+
 def truth_columns(robot_count: int) -> list[str]:
     """Column names of ``truth.csv`` (rig.md, the run-directory contract)."""
     cols = ["t"]
@@ -82,13 +87,13 @@ class PlantSimulator:
         ``out`` (shape ``(1 + 9 n,)``), if given, receives the row (a row of the
         run's truth array, say) and is returned.
         """
-        row = np.empty(1 + 9 * self.count) if out is None else out
+        row = np.empty(1 + _TRUTH_PER_ROBOT * self.count) if out is None else out
         row[0] = self.time_s
         per_robot = row[1:]
-        per_robot.shape = (self.count, 9)  # a view of the row, or an error (reshape could copy)
-        per_robot[:, 0:3] = self.pose
-        per_robot[:, 3:7] = self.wheels[:, VEL.start:CUR.stop]  # speeds then currents, adjacent
-        per_robot[:, 7:9] = applied_v
+        per_robot.shape = (self.count, _TRUTH_PER_ROBOT)  # a view of the row, or an error (reshape could copy)
+        per_robot[:, _TRUTH_POSE] = self.pose
+        per_robot[:, _TRUTH_SPEEDS_CURRENTS] = self.wheels[:, VEL.start:CUR.stop]  # adjacent in the state
+        per_robot[:, _TRUTH_VOLTAGES] = applied_v
         return row
 
     def _disturbances_now(self) -> tuple[np.ndarray, np.ndarray]:
