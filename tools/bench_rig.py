@@ -23,6 +23,7 @@ import os
 import tempfile
 from pathlib import Path
 
+import formation_sil_native
 from hil.inprocess import run_inprocess
 from hil.launcher import run_rig
 from hil.scenario import load_scenario
@@ -68,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     rig_tick_us = plant["wall_s"] / ticks * 1e6
     base_tick_us = baseline.wall_s / scenario.ticks * 1e6
     print(f"scenario {scenario.name}: {scenario.robot_count} robots, {scenario.control_rate_hz:.0f} Hz control, "
-          f"{scenario.exchange_rate_hz:.0f} Hz exchange, {args.duration:.0f} s simulated")
+          f"{scenario.exchange_rate_hz:.0f} Hz exchange, {args.duration:.0f} s simulated; "
+          f"build: {formation_sil_native.status()}")
     base_rtf = scenario.duration_s / baseline.wall_s
     print(f"in-process      : {1e6 / base_tick_us:7.0f} ticks/s  {base_rtf:5.2f}x real time")
     print(f"{args.mode:16s}: {1e6 / rig_tick_us:7.0f} ticks/s  "
