@@ -79,7 +79,8 @@ def pure_python_requested() -> bool:
     return os.environ.get(PURE_PYTHON_ENV, "") not in ("", "0")
 
 
-def _compiled_file(module: str, root: Path) -> Path | None:
+def compiled_file(module: str, root: Path = ROOT) -> Path | None:
+    """The extension module file of ``module`` under ``root``, if there is one."""
     folder = root.joinpath(*module.split(".")[:-1])
     name = module.rsplit(".", 1)[-1]
     for suffix in importlib.machinery.EXTENSION_SUFFIXES:
@@ -92,7 +93,7 @@ def check_build(root: Path = ROOT) -> str | None:
     """None if the compiled modules under ``root`` match their sources, else why not."""
     if pure_python_requested():
         return f"{PURE_PYTHON_ENV} is set"
-    missing = [module for module in COMPILED if _compiled_file(module, root) is None]
+    missing = [module for module in COMPILED if compiled_file(module, root) is None]
     if len(missing) == len(COMPILED):
         return "not compiled at install"
     if missing:
@@ -101,8 +102,9 @@ def check_build(root: Path = ROOT) -> str | None:
         recorded = json.loads((root / MANIFEST_NAME).read_text(encoding="utf-8"))["sources"]
     except (OSError, ValueError, KeyError, TypeError):
         return f"no valid {MANIFEST_NAME} beside the compiled modules"
-    changed = sorted(path for path, digest in source_hashes(root).items() if recorded.get(path) != digest)
-    changed += sorted(set(recorded) - set(source_hashes(root)))
+    current = source_hashes(root)
+    changed = sorted(path for path, digest in current.items() if recorded.get(path) != digest)
+    changed += sorted(set(recorded) - set(current))
     if changed:
         shown = ", ".join(changed[:3]) + (f" and {len(changed) - 3} more" if len(changed) > 3 else "")
         return f"sources changed since the compiled build ({shown}); reinstall to recompile"
@@ -116,7 +118,7 @@ def stray_extensions(root: Path = ROOT) -> tuple[str, ...]:
     for package in HASHED_PACKAGES:
         for path in sorted((root / package).glob("*.py")):
             module = f"{package}.{path.stem}"
-            if module not in COMPILED and _compiled_file(module, root) is not None:
+            if module not in COMPILED and compiled_file(module, root) is not None:
                 stray.append(module)
     return tuple(stray)
 

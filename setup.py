@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-from importlib.machinery import EXTENSION_SUFFIXES
 from pathlib import Path
 
 from setuptools import setup
@@ -37,9 +36,9 @@ class OptionalBuildExt(build_ext):
         for old_group in root.glob("*__mypyc.*"):  # an older build's shared library
             old_group.unlink()
         for module in native.stray_extensions(root):  # compiled by an older build, no longer listed
-            for suffix in EXTENSION_SUFFIXES:
-                root.joinpath(*module.split(".")).with_name(module.rsplit(".", 1)[1] + suffix).unlink(
-                    missing_ok=True)
+            stray = native.compiled_file(module, root)
+            if stray is not None:
+                stray.unlink()
         try:
             super().run()
         except Exception as error:  # noqa: BLE001  (any compiler failure: fall back to pure Python)

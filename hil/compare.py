@@ -77,7 +77,8 @@ def _progress(label: str, done: int, total: int, start: float) -> None:
 
 def _worst(values: Sequence[float | None], pick: Callable[[list[float]], float] = max, scale: float = 1.0,
            digits: int = 4, unit: str = "", missing: str = "-") -> str:
-    """The worst of the evaluated values with its ``unit``, or ``missing`` when no run reached the window."""
+    """``pick`` (max; min, or sum for a total) of the evaluated values with its ``unit``, or
+    ``missing`` when no run reached the window."""
     evaluated = [v for v in values if v is not None]
     return f"{scale * pick(evaluated):.{digits}f}{unit}" if evaluated else missing
 
@@ -94,7 +95,6 @@ def comparison_table(results: list[RunFigures]) -> str:
         rows = [r for r in results if r.controller == kind.value]
         if not rows:
             continue
-        flips = [r.flips for r in rows if r.flips is not None]
         lines.append(
             f"| {kind.value} | {len(rows)} | {sum(r.all_pass for r in rows)}/{len(rows)} "
             f"| {_worst([r.max_distance_error_m for r in rows])} "
@@ -102,7 +102,7 @@ def comparison_table(results: list[RunFigures]) -> str:
             f"| {min(r.connectivity_margin_m for r in rows):.3f} "
             f"| {_worst([r.collision_min_m for r in rows], pick=min, digits=3)} "
             f"| {_worst([r.saturated_fraction for r in rows], scale=100.0, digits=2, unit=' %')} "
-            f"| {sum(flips) if flips else '-'} |"
+            f"| {_worst([r.flips for r in rows], pick=sum, digits=0)} |"
         )
     if any(r.max_distance_error_m is None or r.saturated_fraction is None for r in results):
         lines.append(f"\n-: not evaluated, the runs ended before the window (after {SETTLE_S:g} s, "

@@ -96,14 +96,13 @@ class FleetDynamics:
         self._gamma_torque_vel = self._gamma_torque[self._vel]
         # ... and the Coriolis torque (-w_c v_l, w_c v_r), w_c = c (r/2R) (v_r - v_l), is
         # (S v) * v[swap] with S carrying the coefficient and the signs.
+        # Arc length and heading change from the wheel angle increments are one product too.
         yaw_coef = self._coriolis * self._yaw_per_wheel
         self._coriolis_rows = np.zeros((2 * n, 2 * n))
+        self._arc = np.zeros((2 * n, 2 * n))
         for k in range(n):
             self._coriolis_rows[2 * k, 2 * k:2 * k + 2] = (-yaw_coef[k], yaw_coef[k])
             self._coriolis_rows[2 * k + 1, 2 * k:2 * k + 2] = (yaw_coef[k], -yaw_coef[k])
-        # Arc length and heading change from the wheel angle increments, both at once.
-        self._arc = np.zeros((2 * n, 2 * n))
-        for k in range(n):
             self._arc[k, 2 * k:2 * k + 2] = self._half_r[k]
             self._arc[n + k, 2 * k:2 * k + 2] = (self._yaw_per_wheel[k], -self._yaw_per_wheel[k])
 

@@ -84,6 +84,12 @@ def run_without_control(scenario: Scenario) -> float:
         FirmwareCore.step = original  # type: ignore[method-assign]
 
 
+def whole_run_factor(scenario: Scenario) -> tuple[float, float]:
+    """Real-time factor and wall microseconds per tick of a clean in-process run of ``scenario``."""
+    wall_s = run_inprocess(scenario, progress=False).wall_s
+    return scenario.duration_s / wall_s, wall_s / scenario.ticks * 1e6
+
+
 def controller_step_us(scenario: Scenario, kind: ControllerKind, duration_s: float) -> tuple[float, float]:
     """Mean ``FirmwareCore.step`` time [us] of the leader and of a follower, inside the closed loop.
 
@@ -127,8 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.duration:
         scenario = scenario.with_overrides(duration_s=args.duration)
     if args.factor_only:
-        record = run_inprocess(scenario, progress=False)
-        print(f"{scenario.duration_s / record.wall_s:.3f} {record.wall_s / scenario.ticks * 1e6:.1f}")
+        factor, tick_us = whole_run_factor(scenario)
+        print(f"{factor:.3f} {tick_us:.1f}")
         return 0
     build = formation_sil_native.status()
     print(f"scenario {scenario.name}: {scenario.robot_count} robots, {scenario.control_rate_hz:.0f} Hz, "
@@ -160,10 +166,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  a {TARGET_FACTOR:.0f}x real-time factor leaves {budget_us:.0f} us per tick for all of it; the control "
           f"section alone ({scenario.robot_count} firmware steps) is {control_us / budget_us * 100:.0f} % of that")
 
-    record = run_inprocess(scenario, progress=False)
-    rtf = scenario.duration_s / record.wall_s
+    rtf, tick_us = whole_run_factor(scenario)
     print(f"\nin-process real-time factor: {rtf:.2f}x ({scenario.duration_s:.0f} s simulated in "
-          f"{record.wall_s:.2f} s wall, {record.wall_s / scenario.ticks * 1e6:.0f} us per tick)")
+          f"{scenario.duration_s / rtf:.2f} s wall, {tick_us:.0f} us per tick)")
     free_wall = run_without_control(scenario)
     print(f"ceiling, the same run with firmware steps that cost nothing: {scenario.duration_s / free_wall:.2f}x "
           f"({free_wall / scenario.ticks * 1e6:.0f} us per tick for plant, CAN frames, loop and exchange; "
