@@ -460,7 +460,7 @@ def _shortest_f32(value: float) -> float:
     target = _f32(value)
     for digits in range(1, 10):
         candidate = float(f"{target:.{digits}g}")
-        if _f32(candidate) == target:
+        if abs(candidate) <= _FLOAT32_MAX and _f32(candidate) == target:  # near FLT_MAX it may round past
             return candidate
     return target
 

@@ -199,7 +199,8 @@ class WaypointPath:
     start : (x_m, y_m)
         Where the offset point is when the path begins [m, world frame].
     waypoints : sequence of (x_m, y_m)
-        At least one; consecutive duplicates are dropped.
+        At least one; one that repeats the point before it adds no leg (it is reached with that
+        point), and waypoints that are all the start give a path that stays there.
     speed_m_s, ramp_s : float
         Cruise speed and the duration of the start and stop ramps.
     t_start_s : float
@@ -219,12 +220,14 @@ class WaypointPath:
                  t_start_s: float, ramp_s: float = 2.0, samples_per_segment: int = 64,
                  stop_s: float | None = None) -> None:
         points: list[tuple[float, float]] = [(float(start[0]), float(start[1]))]
+        owner: list[int] = []  # each given waypoint's index in points (a repeated one shares its twin's)
         for wp in waypoints:
             p = (float(wp[0]), float(wp[1]))
             if not all(math.isfinite(c) for c in p):
                 raise ValueError(f"waypoint {wp!r} is not finite")
             if math.dist(p, points[-1]) > 1e-9:
                 points.append(p)
+            owner.append(len(points) - 1)
         if not waypoints:
             raise ValueError("a waypoint path needs at least one waypoint")
         if not (speed_m_s > 0 and ramp_s > 0):
@@ -236,7 +239,7 @@ class WaypointPath:
         self.waypoints = tuple(points[1:])
         self.stop_s = None if stop_s is None else float(stop_s)
         xs, ys = [points[0][0]], [points[0][1]]
-        self.waypoint_arc_m: list[float] = [0.0]
+        point_arc_m = [0.0]  # arc length at each of points
         arc = [0.0]
         for i in range(len(points) - 1):
             p0 = points[i - 1] if i > 0 else _reflect(points[0], points[1])
@@ -246,7 +249,11 @@ class WaypointPath:
                 arc.append(arc[-1] + math.hypot(x - xs[-1], y - ys[-1]))
                 xs.append(x)
                 ys.append(y)
-            self.waypoint_arc_m.append(arc[-1])
+            point_arc_m.append(arc[-1])
+        # The start, then one entry per waypoint as given (a mission's item numbers): a waypoint
+        # that repeats the point before it is reached with it.
+        self.waypoint_arc_m: list[float] = [0.0] + [point_arc_m[k] for k in owner]
+        self._point_arc_m = point_arc_m
         self._x, self._y, self._arc = xs, ys, arc
         self.length_m = arc[-1]
         self._headings = [math.atan2(ys[k + 1] - ys[k], xs[k + 1] - xs[k]) for k in range(len(xs) - 1)]
@@ -258,11 +265,12 @@ class WaypointPath:
         self._node_headings = [chords[0]] + [
             chords[k - 1] + 0.5 * math.remainder(chords[k] - chords[k - 1], math.tau) for k in range(1, len(chords))
         ] + [chords[-1]]
-        # With stops: one leg per waypoint, each from rest to rest; when each begins [s after t_start_s].
+        # With stops: one leg per distinct waypoint, each from rest to rest; when each begins [s
+        # after t_start_s]. Waypoints that are all the start make no leg: the path stays there.
         self._leg_begin_s: list[float] = [0.0]
         if self.stop_s is not None:
-            for k in range(len(self.waypoint_arc_m) - 2):
-                leg = self.waypoint_arc_m[k + 1] - self.waypoint_arc_m[k]
+            for k in range(len(point_arc_m) - 2):
+                leg = point_arc_m[k + 1] - point_arc_m[k]
                 v = min(self.speed_m_s, leg / self.ramp_s)
                 self._leg_begin_s.append(self._leg_begin_s[-1] + leg / v + self.ramp_s + self.stop_s)
 
@@ -279,11 +287,11 @@ class WaypointPath:
     def _progress(self, t_s: float) -> tuple[float, float]:
         """Arc length [m] and speed [m/s] at ``t_s``."""
         t = t_s - self.t_start_s
-        if self.stop_s is None:
+        if self.stop_s is None or len(self._point_arc_m) < 2:
             return _smooth_distance(t, self.length_m, self.speed_m_s, self.ramp_s)
         k = max(bisect.bisect_right(self._leg_begin_s, t) - 1, 0)
-        begin_m = self.waypoint_arc_m[k]
-        d, v = _smooth_distance(t - self._leg_begin_s[k], self.waypoint_arc_m[k + 1] - begin_m,
+        begin_m = self._point_arc_m[k]
+        d, v = _smooth_distance(t - self._leg_begin_s[k], self._point_arc_m[k + 1] - begin_m,
                                 self.speed_m_s, self.ramp_s)
         return begin_m + d, v
 
@@ -321,6 +329,8 @@ def _catmull_rom(p0: tuple[float, float], p1: tuple[float, float], p2: tuple[flo
     t = t1 + u * (t2 - t1)
 
     def lerp(a: tuple[float, float], b: tuple[float, float], ta: float, tb: float) -> tuple[float, float]:
+        if not tb > ta:  # knots that float64 cannot tell apart (points far beyond the others)
+            return b
         w = (t - ta) / (tb - ta)
         return a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1])
 

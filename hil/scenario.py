@@ -211,14 +211,17 @@ _BASELINE = {
     "lpsi_a2": _Key("1/s", 1e-3, 100.0),
 }
 _PATH_COMMON = {"speed_m_s": _Key("m/s", 0.0, 10.0), "ramp_s": _Key("s", 0.01, 600.0)}
+# A path's points within 1000 km of the origin: far beyond the others, a waypoint's spline knots
+# are no longer distinct in float64 (and a typo is likelier than a 1000 km course).
+_POINT = _Key("m", -1e6, 1e6, length=2)
 _PATHS: dict[str, tuple[dict[str, _Key], dict[str, Any]]] = {  # kind -> (its keys, their defaults)
-    "circle": ({"centre_m": _Key("m", length=2), "radius_m": _Key("m", 0.01, 1e4), **_PATH_COMMON,
+    "circle": ({"centre_m": _POINT, "radius_m": _Key("m", 0.01, 1e4), **_PATH_COMMON,
                 "start_angle_rad": _Key("rad", -10.0, 10.0), "counter_clockwise": _Key("", kind=bool)},
                {"start_angle_rad": 0.0, "counter_clockwise": True}),
-    "line": ({"start_m": _Key("m", length=2), "heading_rad": _Key("rad", -10.0, 10.0), **_PATH_COMMON}, {}),
-    "waypoints": ({"start_m": _Key("m", length=2), "waypoints_m": _Key("m", length=2, kind=list), **_PATH_COMMON,
+    "line": ({"start_m": _POINT, "heading_rad": _Key("rad", -10.0, 10.0), **_PATH_COMMON}, {}),
+    "waypoints": ({"start_m": _POINT, "waypoints_m": _Key("m", -1e6, 1e6, length=2, kind=list), **_PATH_COMMON,
                    "stop_s": _Key("s", 0.0, 600.0)}, {"stop_s": None}),
-    "lemniscate": ({"centre_m": _Key("m", length=2), "half_width_m": _Key("m", 0.05, 1e4), **_PATH_COMMON,
+    "lemniscate": ({"centre_m": _POINT, "half_width_m": _Key("m", 0.05, 1e4), **_PATH_COMMON,
                     "rotation_rad": _Key("rad", -10.0, 10.0)}, {"rotation_rad": 0.0}),
 }
 _LEADER = {"initial_pose": _Key("[m, m, rad]", length=3)}
@@ -574,6 +577,7 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
         )
         given = {name: gains[name] for name in raw.get("gains", {})}  # the rest: designed for this robot
         dgains = resolve_gains(_loop_scales(nominal, top["control_rate_hz"]), given)[0]
+        _check_designed_gains(dgains, given)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc
     leader_pose = leader["initial_pose"]
@@ -597,6 +601,20 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
     )
     _check_consistency(scenario)
     return scenario
+
+
+def _check_designed_gains(gains: DscGains, given: dict[str, Any]) -> None:
+    """A gain designed from the robot's constants must lie in its key's range, as a given one
+    does: otherwise the run's own scenario.toml (every key explicit) would not load again."""
+    for name, key in GAIN_KEYS.items():
+        value = getattr(gains, name)
+        low = -math.inf if key.low is None else key.low
+        high = math.inf if key.high is None else key.high
+        if name in given or key.kind is bool or low <= value <= high:
+            continue
+        raise ScenarioError(f"scenario key 'gains.{name}', designed from the [robot] constants, would be "
+                            f"{value:.4g} {key.unit}, out of range {_bounds_text(key)}: check those constants, "
+                            f"or set 'gains.{name}'")
 
 
 def _check_consistency(s: Scenario) -> None:

@@ -26,19 +26,12 @@ from hil.scenario import ScenarioError, parse_scenario
 ROOT = Path(__file__).resolve().parents[1]
 SHORT_RUN = {"can-robot": 3000, "neighbour": 3000, "mavlink": 3000, "socketcand": 3000, "scenario": 2000}
 
-# Parser bugs the fuzzer found and that are not fixed yet: each has a strict xfail reproducer below.
-# (Fixed since, their reproducers now plain tests: tomllib's RecursionError and ValueError, an int
-# beyond the float range.)
-KNOWN_FINDINGS = {
-    "mavlink": (
-        r"property: stats\.handler_errors stays 0",  # PARAM_SET of +-FLT_MAX
-    ),
-    "scenario": (
-        r"property: to_toml round trip",  # a designed gain outside its own key's range
-        r"IndexError at firmware_py/paths\.py:\d+ in \w+",  # a waypoint path with a leg of length 0
-        r"ZeroDivisionError at firmware_py/paths\.py:\d+ in \w+",  # a waypoint path with a very far waypoint
-    ),
-}
+# Parser bugs the fuzzer found and that are not fixed yet (signature patterns), each with a strict
+# xfail reproducer below; none today. Fixed since, their reproducers now plain tests below: tomllib's
+# RecursionError and ValueError, an int beyond the float range, a waypoint on the start (IndexError)
+# or far beyond the others (ZeroDivisionError), a designed gain outside its key's range, PARAM_SET
+# of +-FLT_MAX.
+KNOWN_FINDINGS: dict[str, tuple[str, ...]] = {}
 
 
 def test_every_target_has_a_short_run() -> None:
@@ -85,38 +78,39 @@ _WAYPOINTS = (ROOT / "hil" / "scenarios" / "waypoints.toml").read_text(encoding=
 _LEGS = "waypoints_m = [[4.0, 1.0], [8.0, 0.0], [12.0, 1.5]]"
 
 
-@pytest.mark.xfail(raises=IndexError, strict=True, reason="WaypointPath.sample with a leg of length 0")
-def test_waypoint_on_the_start_is_a_scenario_error() -> None:
-    assert _LEGS in _WAYPOINTS
-    with pytest.raises(ScenarioError):
-        parse_scenario(_WAYPOINTS.replace(_LEGS, "waypoints_m = [[0.0, 0.0]]"))
+def test_waypoints_on_the_start_give_a_leader_that_stays_there() -> None:
+    assert _LEGS in _WAYPOINTS and "stop_s = 3.0" in _WAYPOINTS  # with stops at every waypoint
+    path = parse_scenario(_WAYPOINTS.replace(_LEGS, "waypoints_m = [[0.0, 0.0], [0.0, 0.0]]")).path
+    for t in (0.0, 1.0, 5.0, 100.0):
+        sample = path.sample(t)
+        assert (sample.hx_m, sample.hy_m, sample.hvx_m_s, sample.hvy_m_s) == (0.0, 0.0, 0.0, 0.0)
 
 
-@pytest.mark.xfail(raises=ZeroDivisionError, strict=True, reason="WaypointPath's Catmull-Rom on a far waypoint")
 def test_far_waypoint_is_a_scenario_error() -> None:
-    with pytest.raises(ScenarioError):
+    with pytest.raises(ScenarioError, match=r"waypoints_m\[0\].*\[-1000000.0, 1000000.0\] m"):
         parse_scenario(_WAYPOINTS.replace(_LEGS, "waypoints_m = [[4.4e32, 1.0], [8.0, 0.0], [12.0, 1.5]]"))
 
 
-@pytest.mark.xfail(raises=ScenarioError, strict=True,
-                   reason="a designed gain (k4) outside its key's range: the resolved scenario is refused")
-def test_a_resolved_scenario_parses_again() -> None:
+def test_a_designed_gain_outside_its_range_is_refused_at_load() -> None:
     husky = (ROOT / "hil" / "scenarios" / "husky.toml").read_text(encoding="utf-8")
-    try:
-        scenario = parse_scenario(husky.replace("inductance_h = 0.0008", "inductance_h = 0.00008"))
-    except ScenarioError:
-        return  # refused up front: fixed that way
-    assert parse_scenario(scenario.to_toml()) == scenario
+    assert "inductance_h = 0.0008" in husky
+    with pytest.raises(ScenarioError, match=r"'gains\.k4', designed from the \[robot\] constants.*set 'gains\.k4'"):
+        parse_scenario(husky.replace("inductance_h = 0.0008", "inductance_h = 0.00008"))
+    # Given explicitly, the same robot loads, and its resolved scenario loads again unchanged.
+    scenario = parse_scenario(husky.replace("inductance_h = 0.0008", "inductance_h = 0.00008")
+                              + "\n[gains]\nk4 = 0.5\n")
+    assert scenario.gains.k4 == 0.5 and parse_scenario(scenario.to_toml()) == scenario
 
 
-@pytest.mark.xfail(raises=AssertionError, strict=True,
-                   reason="_shortest_f32 of +-FLT_MAX: struct cannot pack the rounded decimal (a handler error)")
-def test_param_set_of_float32_max_is_refused_by_an_echo() -> None:
+@pytest.mark.parametrize("value", [3.4028234663852886e38, -3.4028234663852886e38])
+def test_param_set_of_float32_max_is_refused_by_an_echo(value: float) -> None:
     vehicle = MavlinkVehicle(MavlinkConfig(1), ParameterTable([ParamSpec("FORM_K1", 1.0, 0.001, 100.0)]))
     station = mav.MAVLink(None, 255, 190)
-    message = station.param_set_encode(1, 1, b"FORM_K1", -3.4028234663852886e38, mav.MAV_PARAM_TYPE_REAL32)
+    message = station.param_set_encode(1, 1, b"FORM_K1", value, mav.MAV_PARAM_TYPE_REAL32)
     replies = vehicle.receive(message.pack(station), 1.0)
-    assert vehicle.stats.handler_errors == 0 and len(replies) == 1  # the unchanged value echoed
+    assert vehicle.stats.handler_errors == 0 and vehicle.stats.param_refused == 1 and len(replies) == 1
+    echo = mav.MAVLink(None, 1, 1).parse_char(replies[0])
+    assert echo.param_id == "FORM_K1" and echo.param_value == 1.0  # the unchanged value
 
 
 # --------------------------------------------------------------------------------- the oracle catches findings

@@ -81,3 +81,19 @@ def test_paths_refuse_bad_parameters() -> None:
         LemniscatePath(0.0, 0.0, 0.0, 0.3, 3.0)
     with pytest.raises(ValueError):
         WaypointPath((0.0, 0.0), [(1.0, 0.0)], 0.3, 0.0, stop_s=-1.0)
+
+
+def test_a_repeated_waypoint_keeps_the_mission_numbering() -> None:
+    # A mission's items are numbered as given: a waypoint that repeats the one before it (or the
+    # start) is reached with it, and the last item is still the path's end.
+    path = WaypointPath((0.0, 0.0), [(0.0, 0.0), (2.0, 0.0), (2.0, 0.0), (2.0, 2.0)], 0.3, 0.0, stop_s=1.0)
+    arcs = path.waypoint_arc_m
+    assert len(arcs) == 5 and arcs[1] == 0.0 and arcs[2] == arcs[3] > 0.0 and arcs[4] == path.length_m
+    assert path.distance(1e4) == path.length_m
+
+
+def test_waypoints_far_beyond_the_others_do_not_break_the_spline() -> None:
+    # Knots that float64 cannot tell apart (a waypoint 1e17 m away beside 4 m legs): finite samples.
+    path = WaypointPath((0.0, 0.0), [(1e17, 1.0), (8.0, 0.0), (12.0, 1.5)], 1.0, 0.0)
+    for t in (0.0, 1.0, 10.0):
+        assert all(math.isfinite(v) for v in path.sample(t))

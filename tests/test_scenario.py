@@ -122,9 +122,11 @@ def test_start_separation_is_measured_on_offset_points() -> None:
     (lambda t: t.replace("steps = 2", "steps = 1.5"),
      r"^scenario key 'disturbance.steps' must be an integer in range \[0, 100\]; got 1.5$"),
     (lambda t: t.replace("centre_m = [0.0, 0.0]", "centre_m = [0.0, \"x\"]"),
-     r"^scenario key 'leader_path.centre_m' must be a list of 2 numbers \(m\); got \[0.0, 'x'\]$"),
+     r"^scenario key 'leader_path.centre_m' must be a list of 2 numbers in range "
+     r"\[-1000000.0, 1000000.0\] m; got \[0.0, 'x'\]$"),
     (lambda t: t.replace("centre_m = [0.0, 0.0]", "centre_m = [0.0, nan]"),
-     r"^scenario key 'leader_path.centre_m' entries must be finite numbers \(m\); got \[0.0, nan\]$"),
+     r"^scenario key 'leader_path.centre_m' entries must be finite numbers in range "
+     r"\[-1000000.0, 1000000.0\] m; got \[0.0, nan\]$"),
     (lambda t: t.replace("seed = 1\n", "seed = 99999999999\n"),
      r"^scenario key 'seed' = 99999999999 is out of range \[0, 4294967295\]$"),
 ])
@@ -211,7 +213,7 @@ def test_shipped_scenarios_load_and_every_leader_path_kind_round_trips() -> None
     ('kind = "line"\nstart_m = [0.0, 0.0]\nheading_rad = 0.0\nspeed_m_s = 0.3\nramp_s = 3.0\nradius_m = 3.0',
      r"^unknown scenario key 'leader_path.radius_m' \(known keys: heading_rad, kind, ramp_s, speed_m_s, start_m\)"),
     ('kind = "waypoints"\nstart_m = [0.0, 0.0]\nwaypoints_m = [[1.0, 0.0], [2.0]]\nspeed_m_s = 0.3\nramp_s = 3.0',
-     r"^scenario key 'leader_path.waypoints_m\[1\]' must be a list of 2 numbers \(m\)"),
+     r"^scenario key 'leader_path.waypoints_m\[1\]' must be a list of 2 numbers in range \[-1000000.0, 1000000.0\] m"),
     ('kind = "waypoints"\nstart_m = [0.0, 0.0]\nwaypoints_m = []\nspeed_m_s = 0.3\nramp_s = 3.0',
      r"^scenario key 'leader_path.waypoints_m' must be a non-empty list of \[x, y\] points"),
     ('kind = "lemniscate"\ncentre_m = [0.0, 0.0]\nspeed_m_s = 0.3\nramp_s = 3.0',
