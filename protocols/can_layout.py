@@ -11,11 +11,14 @@ range checks and the scale factors written out as literals, and the CRC.
 The generated source is kept in :attr:`MessageLayout.source`. Only numbers
 computed here enter that source, never a name read from the DBC.
 
-Layout rules: every signal little-endian (Intel), integer-valued (no DBC
-float signals), positive scale, no multiplexing, classic 11-bit frame of at
-most 8 bytes. A signal is either a byte-aligned 8/16/32/64-bit field (one
-``struct`` field) or an unsigned field inside one byte (bits of a shared
-``B`` field). Unused bytes are ``struct`` padding: sent as 0, ignored on
+Layout rules: every signal of a message in one byte order, integer-valued
+(no DBC float signals), positive scale, no multiplexing, classic frame
+(11-bit id, or 29-bit where the caller allows it) of at most 8 bytes. A
+little-endian (Intel) signal is either a byte-aligned 8/16/32/64-bit field
+(one ``struct`` field) or an unsigned field inside one byte (bits of a
+shared ``B`` field); a big-endian (Motorola) signal is a byte-aligned
+8/16/32/64-bit field (DBC start bit 7 of its first byte), as the VESC
+protocol's are. Unused bytes are ``struct`` padding: sent as 0, ignored on
 receipt. A signal named ``crc`` must be an unsigned raw byte filling the
 last byte; it carries :func:`crc8_sae_j1850` of every byte before it.
 
@@ -204,7 +207,7 @@ class MessageLayout:
     Attributes
     ----------
     name, frame_id, length : str, int, int
-        DBC message name, 11-bit arbitration id, data length in bytes.
+        DBC message name, arbitration id, data length in bytes.
     signals : tuple of SignalSpec
         Data signals in the order ``pack`` takes and ``unpack`` returns them.
     has_crc : bool
@@ -219,6 +222,8 @@ class MessageLayout:
         FrameLengthError, FrameCrcError or SignalRangeError.
     source : str
         The generated Python source of ``pack`` and ``unpack``.
+    is_extended : bool
+        Whether the id is a 29-bit (extended) one.
     """
 
     name: str
@@ -230,6 +235,7 @@ class MessageLayout:
     pack: Callable[..., bytes]
     unpack: Callable[[bytes | bytearray | memoryview], tuple[Any, ...]]
     source: str
+    is_extended: bool = False
 
 
 _STRUCT_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
@@ -237,7 +243,7 @@ _STRUCT_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): 
 
 
 def compile_message(message: Message, order: Sequence[str], *,
-                    crc_required: bool) -> MessageLayout:
+                    crc_required: bool, extended_allowed: bool = False) -> MessageLayout:
     """Compile one cantools message into a :class:`MessageLayout`.
 
     Parameters
@@ -249,6 +255,8 @@ def compile_message(message: Message, order: Sequence[str], *,
         takes them; must name exactly the message's data signals.
     crc_required : bool
         Whether the message must (True) or must not (False) carry ``crc``.
+    extended_allowed : bool
+        Whether a 29-bit (extended) id is allowed (the VESC bus); else 11-bit only.
 
     Raises
     ------
@@ -257,8 +265,12 @@ def compile_message(message: Message, order: Sequence[str], *,
         misplaced, or the layout breaks a rule of the module docstring.
     """
     where = f"DBC message {message.name} (0x{message.frame_id:03X})"
-    if message.is_extended_frame or message.is_fd or message.is_container:
-        raise DbcLayoutError(f"{where}: only classic frames with 11-bit ids are supported")
+    if (message.is_extended_frame and not extended_allowed) or message.is_fd or message.is_container:
+        ids = "11-bit or 29-bit" if extended_allowed else "11-bit"
+        raise DbcLayoutError(f"{where}: only classic frames with {ids} ids are supported")
+    if len({signal.byte_order for signal in message.signals}) > 1:
+        raise DbcLayoutError(f"{where}: signals of one message must share one byte order "
+                             "(all little-endian or all big-endian)")
     if not 1 <= message.length <= 8:
         raise DbcLayoutError(f"{where}: length {message.length} is not a classic CAN length")
     by_name = {signal.name: signal for signal in message.signals}
@@ -294,13 +306,14 @@ def compile_message(message: Message, order: Sequence[str], *,
     }
     exec(compile(source, f"<compiled DBC message {message.name}>", "exec"), namespace)
     return MessageLayout(message.name, message.frame_id, message.length, specs,
-                         crc is not None, body, namespace["pack"], namespace["unpack"], source)
+                         crc is not None, body, namespace["pack"], namespace["unpack"], source,
+                         bool(message.is_extended_frame))
 
 
 def _check_supported(where: str, signal: Signal) -> None:
     name = f"{where}, signal {signal.name}"
-    if signal.byte_order != "little_endian":
-        raise DbcLayoutError(f"{name}: only little-endian (Intel) signals are supported")
+    if signal.byte_order not in ("little_endian", "big_endian"):
+        raise DbcLayoutError(f"{name}: byte order {signal.byte_order!r} is not supported")
     if signal.is_float:
         raise DbcLayoutError(f"{name}: DBC float signals are not supported")
     if signal.is_multiplexer or signal.multiplexer_ids:
@@ -331,7 +344,7 @@ def _spec(where: str, signal: Signal) -> SignalSpec:
 
 def _compile_struct(where: str, signals: Sequence[Signal],
                     body_length: int) -> tuple[struct.Struct, list[tuple[int, int]]]:
-    """Little-endian ``struct`` of the bytes before the CRC.
+    """``struct`` of the bytes before the CRC, in the signals' byte order.
 
     Returns the struct and, per signal, ``(slot, shift)``: the index of its
     struct field and, for a field inside a shared byte, its bit shift (-1
@@ -340,15 +353,25 @@ def _compile_struct(where: str, signals: Sequence[Signal],
     fields: dict[int, str] = {}  # first byte -> struct code
     occupied: set[int] = set()
     shared: dict[int, int] = {}  # byte holding sub-byte fields -> mask of bits taken
+    big_endian = any(signal.byte_order == "big_endian" for signal in signals)
     for signal in signals:
         _check_supported(where, signal)
         name = f"{where}, signal {signal.name}"
-        first, last = signal.start // 8, (signal.start + signal.length - 1) // 8
+        code = _STRUCT_CODES.get((signal.length, signal.is_signed))
+        if big_endian:
+            # Motorola: the DBC start bit is the MSB's, bit 7 of the first byte for an aligned field.
+            if signal.start % 8 != 7 or code is None:
+                raise DbcLayoutError(f"{name}: a big-endian signal must be a byte-aligned 8/16/32/64-bit "
+                                     f"field (start bit 7 of its first byte); got start {signal.start}, "
+                                     f"length {signal.length}")
+            first = signal.start // 8
+            last = first + signal.length // 8 - 1
+        else:
+            first, last = signal.start // 8, (signal.start + signal.length - 1) // 8
         if last >= body_length:
             raise DbcLayoutError(f"{name}: reaches byte {last}, beyond the data bytes "
                                  f"0..{body_length - 1}")
-        code = _STRUCT_CODES.get((signal.length, signal.is_signed))
-        if signal.start % 8 == 0 and code is not None:
+        if (big_endian or signal.start % 8 == 0) and code is not None:
             span = set(range(first, last + 1))
             if span & occupied:
                 raise DbcLayoutError(f"{name}: overlaps another signal")
@@ -367,7 +390,7 @@ def _compile_struct(where: str, signals: Sequence[Signal],
                 f"{name}: bits {signal.start}..{signal.start + signal.length - 1} ({kind}) are "
                 "neither a byte-aligned 8/16/32/64-bit field nor an unsigned field inside one "
                 "byte, so struct cannot express them")
-    fmt, padding = ["<"], 0
+    fmt, padding = [">" if big_endian else "<"], 0
     slot_of_byte: dict[int, int] = {}
     for byte in range(body_length):
         if byte in fields:
@@ -380,7 +403,7 @@ def _compile_struct(where: str, signals: Sequence[Signal],
         fmt.append(f"{padding}x")
     body = struct.Struct("".join(fmt))
     slots = [(slot_of_byte[signal.start // 8],
-              signal.start % 8 if signal.start // 8 in shared else -1) for signal in signals]
+              signal.start % 8 if signal.start // 8 in shared else -1) for signal in signals]  # BE: never shared
     return body, slots
 
 
