@@ -3,6 +3,7 @@
     formation-sil run [--scenario FILE] [--mode lockstep|realtime|inprocess] [--out DIR] [--seed N]
     formation-sil compare [--scenario FILE] [--seeds N] [--jobs J]
     formation-sil montecarlo [--scenario FILE] [--seeds N] [--controller K] [--jobs J]
+        (run, compare, montecarlo: --drivers reference|vesc overrides the scenario's [drivers] profile)
     formation-sil report DIR          # re-evaluate a run directory from its truth.csv
     formation-sil scenario            # print the embedded default scenario (a template)
     formation-sil bench               # controller step time and real-time factor
@@ -28,7 +29,7 @@ from pathlib import Path
 from firmware_py.controllers import ControllerKind
 from hil.inprocess import RunRecord
 from hil.lifeline import Interrupted, interrupt_on_signals
-from hil.scenario import Scenario, ScenarioError, load_scenario, speed_warnings
+from hil.scenario import DRIVER_PROFILES, Scenario, ScenarioError, load_scenario, speed_warnings
 
 
 class UsageError(ValueError):
@@ -46,6 +47,8 @@ def _scenario_from(args: argparse.Namespace) -> Scenario:
         changes["duration_s"] = args.duration
     if getattr(args, "controller", None) is not None:
         changes["controller"] = ControllerKind(args.controller)
+    if getattr(args, "drivers", None) is not None:
+        changes["driver_profile"] = args.drivers
     scenario = scenario.with_overrides(**changes) if changes else scenario
     for warning in speed_warnings(scenario):
         print(f"formation-sil: warning: {warning}", file=sys.stderr)
@@ -225,6 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
         if controller:  # compare runs every controller
             p.add_argument("--controller", choices=[k.value for k in ControllerKind],
                            help="override the scenario's controller")
+        p.add_argument("--drivers", choices=DRIVER_PROFILES,
+                       help="override the scenario's [drivers] profile: reference (robot.dbc) or vesc (vesc.dbc)")
 
     run = sub.add_parser("run", help="run one scenario and write its run directory")
     common(run)

@@ -236,6 +236,43 @@ _MAVLINK = {
     "origin_alt_m": _Key("m", -1000.0, 10000.0),
     "signing_key_hex": _Key("64 hex digits (32 bytes)", kind=str),
 }
+DRIVER_PROFILES = ("reference", "vesc")
+"""The motor-driver protocols a scenario can put on its robots' buses (``[drivers] profile``)."""
+_DRIVERS = {
+    "profile": _Key("", choices=DRIVER_PROFILES),
+    "vesc_pole_pairs": _Key("pole pairs", 1, 100, kind=int),
+    "vesc_status_rate_hz": _Key("Hz", 1.0, 1000.0),
+    "vesc_status_4_rate_hz": _Key("Hz", 1.0, 1000.0),
+    "vesc_timeout_s": _Key("s", 0.001, 60.0),
+    "vesc_max_duty": _Key("", 0.1, 1.0),
+    "vesc_abs_current_max_a": _Key("A", 0.1, 1000.0),
+}
+_DRIVERS_DEFAULTS: dict[str, Any] = {
+    "profile": "reference", "vesc_pole_pairs": 7, "vesc_status_rate_hz": 500.0, "vesc_status_4_rate_hz": 50.0,
+    "vesc_timeout_s": 0.5, "vesc_max_duty": 0.95, "vesc_abs_current_max_a": 130.0,
+}
+
+
+@dataclass(frozen=True)
+class DriverSettings:
+    """The robots' motor drivers: which protocol (``profile``) and, for ``vesc``, the VESC's settings.
+
+    ``reference``: the project's own driver frames (``protocols/robot.dbc``). ``vesc``: two VESCs per
+    robot (``protocols/vesc.dbc``); ``vesc_pole_pairs`` of the motor (ERPM and tachometer scale),
+    ``vesc_status_rate_hz`` the CAN status rate 1 (STATUS and STATUS_5), ``vesc_status_4_rate_hz`` rate 2
+    (STATUS_4), ``vesc_timeout_s`` the command timeout (App Settings -> General), ``vesc_max_duty`` the
+    duty limit (l_max_duty), ``vesc_abs_current_max_a`` the absolute current fault limit (l_abs_current_max).
+    """
+
+    profile: str = "reference"
+    vesc_pole_pairs: int = 7
+    vesc_status_rate_hz: float = 500.0
+    vesc_status_4_rate_hz: float = 50.0
+    vesc_timeout_s: float = 0.5
+    vesc_max_duty: float = 0.95
+    vesc_abs_current_max_a: float = 130.0
+
+
 _MAVLINK_DEFAULTS: dict[str, Any] = {
     "enabled": True, "ground_port": 14550, "heartbeat_hz": 1.0, "position_hz": 10.0, "status_hz": 1.0,
     "origin_lat_deg": 47.397742, "origin_lon_deg": 8.545594, "origin_alt_m": 488.0, "signing_key_hex": None,
@@ -268,7 +305,7 @@ _FOLLOWER = {
 
 _DEFAULT_GAINS = DscGains()
 _SECTIONS = ("[geometry]", "[robot]", "[uncertainty]", "[disturbance]", "[gains]", "[firmware]",
-             "[baseline]", "[leader_path]", "[leader]", "[mavlink]", "[[followers]]")
+             "[baseline]", "[leader_path]", "[leader]", "[mavlink]", "[drivers]", "[[followers]]")
 
 
 def check_seed(seed: object, what: str = "scenario key 'seed'") -> int:
@@ -331,6 +368,7 @@ class Scenario:
     mavlink: MavlinkSettings = MavlinkSettings(**{k: v for k, v in _MAVLINK_DEFAULTS.items()
                                                   if k != "signing_key_hex"}, signing_key=None)
     gains_given: frozenset[str] = field(default=frozenset(), compare=False)  # the [gains] keys the file set
+    drivers: DriverSettings = DriverSettings()
 
     def gain_origins(self) -> dict[str, str]:
         """Where each gain came from: the scenario's ``[gains]``, or derived from the nominal robot."""
@@ -398,7 +436,7 @@ class Scenario:
 
         ``seed`` must be in ``SEED_RANGE``; ``duration_s`` and the rates in
         their scenario-key ranges; ``controller`` a ``ControllerKind`` or
-        its name.
+        its name; ``driver_profile`` (``--drivers``) one of ``DRIVER_PROFILES``.
 
         Raises
         ------
@@ -413,6 +451,9 @@ class Scenario:
         if "controller" in changes and not isinstance(changes["controller"], ControllerKind):
             changes["controller"] = ControllerKind(_check("controller", changes["controller"],
                                                           _TOP["controller"]))
+        if "driver_profile" in changes:
+            profile = _check("drivers.profile", changes.pop("driver_profile"), _DRIVERS["profile"])
+            changes["drivers"] = replace(changes.get("drivers", self.drivers), profile=profile)
         scenario = replace(self, **changes)
         _check_consistency(scenario)
         return scenario
@@ -447,6 +488,7 @@ def _as_raw(s: Scenario) -> dict[str, Any]:
         "leader": {"initial_pose": list(s.leader_pose)},
         "mavlink": {**{f.name: getattr(s.mavlink, f.name) for f in fields(MavlinkSettings) if f.name != "signing_key"},
                     **({"signing_key_hex": s.mavlink.signing_key.hex()} if s.mavlink.signing_key else {})},
+        "drivers": {f.name: getattr(s.drivers, f.name) for f in fields(DriverSettings)},
         "followers": [{"parent": f.parent, "slot_m": list(f.slot_m), "initial_pose": list(f.initial_pose)}
                       for f in s.followers],
     }
@@ -540,6 +582,7 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
     path_raw = _path_table(raw.get("leader_path", {}))
     leader = _table(raw.get("leader", {}), "leader", _LEADER, {"initial_pose": None})
     mav = _table(raw.get("mavlink", {}), "mavlink", _MAVLINK, _MAVLINK_DEFAULTS)
+    drivers = DriverSettings(**_table(raw.get("drivers", {}), "drivers", _DRIVERS, _DRIVERS_DEFAULTS))
     key_hex = mav.pop("signing_key_hex")
     try:
         signing_key = bytes.fromhex(key_hex) if key_hex is not None else None
@@ -598,6 +641,7 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
         neighbour_timeout_s=fw["neighbour_timeout_s"], baseline=base, path=path,
         leader_pose=tuple(leader_pose), followers=followers,
         mavlink=MavlinkSettings(**mav, signing_key=signing_key), gains_given=frozenset(given),
+        drivers=drivers,
     )
     _check_consistency(scenario)
     return scenario
@@ -625,6 +669,13 @@ def _check_consistency(s: Scenario) -> None:
                             f"for {s.control_rate_hz} Hz")
     if abs(1e9 / s.control_rate_hz - s.period_ns) > 1e-6:
         raise ScenarioError("scenario key 'control_rate_hz' must give a whole number of ns per tick")
+    d = s.drivers
+    vesc_rates = (("vesc_status_rate_hz", d.vesc_status_rate_hz), ("vesc_status_4_rate_hz", d.vesc_status_4_rate_hz))
+    for key, rate in vesc_rates if d.profile == "vesc" else ():
+        ratio = s.control_rate_hz / rate
+        if rate > s.control_rate_hz or abs(ratio - round(ratio)) > 1e-9:
+            raise ScenarioError(f"scenario key 'drivers.{key}' must divide 'control_rate_hz' (status frames go out "
+                                f"on plant ticks); got {rate} Hz for {s.control_rate_hz} Hz")
     if s.robot_count > 255:
         raise ScenarioError("at most 254 followers")
     for f in s.followers:

@@ -9,6 +9,7 @@ import pytest
 
 from hil.scenario import (
     _BASELINE,
+    _DRIVERS,
     _FIRMWARE,
     _MAVLINK,
     GAIN_KEYS,
@@ -165,9 +166,9 @@ def test_template_lists_the_optional_sections_with_their_defaults() -> None:
     line = re.compile(r"^# (\[\w+\](\s+#.*)?|\w+ = .*)$")
     uncommented = "\n".join(ln[2:] if line.match(ln) else ln for ln in text.splitlines())
     raw = tomllib.loads(uncommented)
-    assert tomllib.loads(text).keys().isdisjoint({"gains", "firmware", "baseline", "mavlink"})
+    assert tomllib.loads(text).keys().isdisjoint({"gains", "firmware", "baseline", "mavlink", "drivers"})
     for section, spec in (("gains", GAIN_KEYS), ("firmware", _FIRMWARE), ("baseline", _BASELINE),
-                          ("mavlink", _MAVLINK)):
+                          ("mavlink", _MAVLINK), ("drivers", _DRIVERS)):
         assert set(raw[section]) == set(spec) - {"signing_key_hex"}, section
     assert "signing_key_hex" in text
     assert parse_scenario(uncommented) == load_scenario()  # the listed values are the defaults
