@@ -41,6 +41,8 @@ class FrameStats:
 class FirmwareFrames:
     """Decode driver feedback, encode voltage commands with a rolling counter."""
 
+    feedback_types: tuple[type, ...] = (WheelFeedback,)  # the messages that carry a wheel's feedback
+
     def __init__(self, codec: RobotCanCodec) -> None:
         self._codec = codec
         self._ids = codec.ids
@@ -89,3 +91,7 @@ class FirmwareFrames:
     def voltage_frame(self, right_v: float, left_v: float, enable: bool = True) -> Frame:
         """The voltage command frame for this tick (voltages already within the bus limit)."""
         return self._codec.encode(VoltageCommand(right_v, left_v, self._counter.next(), enable))
+
+    def command_frames(self, right_v: float, left_v: float, enable: bool = True) -> list[Frame]:
+        """This period's command frames (one: the voltage command of both wheels)."""
+        return [self.voltage_frame(right_v, left_v, enable)]

@@ -27,7 +27,7 @@ from firmware_py.controllers import (
     classify_pairs,
     own_state,
 )
-from firmware_py.estimator import WheelOdometry
+from firmware_py.estimator import TachometerOdometry, WheelOdometry
 from firmware_py.geometry import DriveGeometry
 from firmware_py.law import DscGains, EdgeKind, FormationTarget, MotorNominal, PointState
 from firmware_py.paths import LeaderPath, PathSample, WaypointPath
@@ -48,6 +48,9 @@ class FirmwareConfig:
     bearings, formation heading ``formation_heading_rad``) or ``"leader"``
     (bearings relative to the leader path's heading, passed down the tree).
     ``neighbour_timeout_s``: a neighbour state older than this is lost.
+    ``wheel_sensing``: ``"encoder"`` (counts; speeds from their differences) or
+    ``"tachometer"`` (a VESC's tachometer steps and measured speeds, see
+    ``firmware_py.estimator.TachometerOdometry``).
     """
 
     robot_id: int
@@ -67,6 +70,7 @@ class FirmwareConfig:
     bearing_frame: str = "world"
     formation_heading_rad: float = 0.0
     neighbour_timeout_s: float = 0.5
+    wheel_sensing: str = "encoder"
 
     @property
     def period_s(self) -> float:
@@ -84,12 +88,15 @@ class FirmwareConfig:
 
 
 class WheelFeedbackSample(NamedTuple):
-    """Decoded driver feedback of one tick: wrapping int32 counts and currents [A]."""
+    """Decoded driver feedback of one tick: wrapping int32 counts and currents [A]; wheel speeds
+    [rad/s] where the drivers measure them (a VESC's ERPM), else 0 (not used)."""
 
     counts_right: int
     counts_left: int
     current_right_a: float
     current_left_a: float
+    speed_right_rad_s: float = 0.0
+    speed_left_rad_s: float = 0.0
 
 
 class FirmwareOutput(NamedTuple):
@@ -113,8 +120,9 @@ class FirmwareCore:
 
     def __init__(self, config: FirmwareConfig) -> None:
         self.config = config
-        self._odometry = WheelOdometry(config.geometry, config.counts_per_wheel_rev,
-                                       config.initial_pose, config.speed_filter_s)
+        odometry = TachometerOdometry if config.wheel_sensing == "tachometer" else WheelOdometry
+        self._odometry: WheelOdometry = odometry(config.geometry, config.counts_per_wheel_rev,
+                                                 config.initial_pose, config.speed_filter_s)
         self._controller: Controller | None = None
         self._own = own_state(self._odometry.estimate, config.geometry)
         self._tick = 0
@@ -240,8 +248,7 @@ class FirmwareCore:
         """
         cfg = self.config
         dt = cfg.period_s if dt_s is None else dt_s
-        estimate = self._odometry.update(feedback.counts_right, feedback.counts_left,
-                                         dt if feedback_dt_s is None else feedback_dt_s)
+        estimate = self._odometry.update_sample(feedback, dt if feedback_dt_s is None else feedback_dt_s)
         self._own = own = own_state(estimate, cfg.geometry)
         self._tick = tick
         self._last_t_s = t_s

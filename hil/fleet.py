@@ -6,10 +6,13 @@ lockstep, real time) builds the same plant and the same firmware.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from firmware_py.baselines import PiGains
 from firmware_py.firmware import FirmwareConfig
+from hil.driver_profiles import driver_profile
 from hil.scenario import Scenario
 from plant.disturbance import FleetDisturbances
 from plant.driver import DriverConfig
@@ -25,14 +28,16 @@ def true_params(scenario: Scenario) -> list[RobotParams]:
 
 
 def build_plant(scenario: Scenario) -> PlantSimulator:
-    """The plant of a scenario: true parameters, disturbances and sensor noise from its seed."""
+    """The plant of a scenario: true parameters, disturbances and sensor noise from its seed; its
+    position sensor resolves what the scenario's drivers report (encoder counts, a VESC's tachometer)."""
     seeds = np.random.SeedSequence(scenario.seed).spawn(3)
     disturbances = FleetDisturbances(scenario.robot_count, scenario.disturbance, scenario.duration_s,
                                      np.random.default_rng(seeds[1]))
     sensor = CurrentSensorModel(scenario.current_resolution_a, scenario.current_noise_a,
                                 np.random.default_rng(seeds[2]))
     return PlantSimulator(true_params(scenario), np.array(scenario.initial_poses()), disturbances,
-                          EncoderModel(scenario.counts_per_wheel_rev), sensor, scenario.period_ns * 1e-9)
+                          EncoderModel(driver_profile(scenario).counts_per_wheel_rev), sensor,
+                          scenario.period_ns * 1e-9)
 
 
 def driver_config(scenario: Scenario) -> DriverConfig:
@@ -52,16 +57,19 @@ def pi_gains(scenario: Scenario) -> PiGains:
 
 
 def firmware_config(scenario: Scenario, robot_id: int) -> FirmwareConfig:
-    """What robot ``robot_id``'s firmware is configured with (nominal constants only)."""
+    """What robot ``robot_id``'s firmware is configured with (nominal constants only; the voltage
+    limit and the wheel sensing those of the scenario's drivers)."""
     peers = tuple(j for j in range(scenario.robot_count) if j != robot_id)
+    drivers = driver_profile(scenario)
     return FirmwareConfig(
         robot_id=robot_id, peer_ids=peers, controller=scenario.controller,
-        geometry=scenario.geometry, motor=scenario.motor_nominal, gains=scenario.gains,
+        geometry=scenario.geometry, motor=replace(scenario.motor_nominal, bus_voltage_v=drivers.voltage_limit_v),
+        gains=scenario.gains,
         pi_gains=pi_gains(scenario), bounds=scenario.bounds,
-        counts_per_wheel_rev=scenario.counts_per_wheel_rev, speed_filter_s=scenario.speed_filter_s,
+        counts_per_wheel_rev=drivers.counts_per_wheel_rev, speed_filter_s=scenario.speed_filter_s,
         initial_pose=scenario.initial_poses()[robot_id], period_ns=scenario.period_ns,
         target=None if robot_id == 0 else scenario.target(robot_id),
         path=scenario.path if robot_id == 0 else None,
         bearing_frame=scenario.bearing_frame, formation_heading_rad=scenario.formation_heading_rad,
-        neighbour_timeout_s=scenario.neighbour_timeout_s,
+        neighbour_timeout_s=scenario.neighbour_timeout_s, wheel_sensing=drivers.wheel_sensing,
     )

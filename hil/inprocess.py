@@ -1,7 +1,9 @@
 """In-process mode: plant, drivers and every firmware in one process, wired by memory.
 
 The wiring is the rig's, minus the transports: CAN frames pass as bytes
-through the same codec, driver emulation and firmware frame adapter;
+through the same codec, driver emulation and firmware frame adapter (those
+of the scenario's driver profile, so their resolutions and rates apply here
+too: every frame the plant would send on a tick, status included);
 neighbour states pass through the same exchange schedule as in lockstep
 (at tick k a firmware holds the states published at the latest exchange
 tick before k). So a seed gives the same ground truth here and in the
@@ -16,14 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from firmware_py.can_frames import FirmwareFrames
 from firmware_py.firmware import FirmwareCore
-from hil.fleet import build_plant, driver_config, firmware_config
+from hil.driver_profiles import driver_profile
+from hil.fleet import build_plant, firmware_config
 from hil.progress import Progress
 from hil.scenario import Scenario
-from plant.driver import DriverPair
 from plant.simulator import truth_columns
-from protocols.can_codec import RobotCanCodec
 from protocols.neighbour import NeighbourState
 
 
@@ -42,11 +42,12 @@ class RunRecord:
 
 def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
     """Run ``scenario`` to its end in this process."""
-    codec = RobotCanCodec.load_file()
+    profile = driver_profile(scenario)
+    codec = profile.codec()
     plant = build_plant(scenario)
     n = scenario.robot_count
-    drivers = [DriverPair(codec, driver_config(scenario)) for _ in range(n)]
-    frames = [FirmwareFrames(codec) for _ in range(n)]
+    drivers = [profile.plant_drivers(codec) for _ in range(n)]
+    frames = [profile.firmware_frames(codec) for _ in range(n)]
     cores = [FirmwareCore(firmware_config(scenario, k)) for k in range(n)]
     published: dict[int, NeighbourState] = {k: core.initial_state() for k, core in enumerate(cores)}
     ticks, period_ns, every = scenario.ticks, scenario.period_ns, scenario.exchange_every
@@ -59,13 +60,15 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
         t_s = cores[0].config.tick_time_s(tick)
         sample = plant.sense()
         counts, currents = sample.encoder_counts.tolist(), sample.currents_a.tolist()
+        speeds = sample.wheel_speeds_rad_s.tolist()
         for k in range(n):
-            for arb_id, data in drivers[k].feedback_frames(counts[k], currents[k]):
+            for arb_id, data in drivers[k].tick_frames(tick, now_ns, counts[k], currents[k], speeds[k]):
                 frames[k].accept(arb_id, data)
             feedback = frames[k].feedback()
-            assert feedback is not None  # both wheels were just delivered
+            assert feedback is not None  # both wheels were delivered (at tick 0, and held since)
             out = cores[k].step(tick, t_s, feedback, published)
-            drivers[k].receive(*frames[k].voltage_frame(out.right_v, out.left_v), now_ns)
+            for arb_id, data in frames[k].command_frames(out.right_v, out.left_v):
+                drivers[k].receive(arb_id, data, now_ns)
             applied[k] = drivers[k].output(now_ns)
         if tick % every == 0:
             # Exchange tick: the states reach the others for the next ticks (lockstep's schedule).

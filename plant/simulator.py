@@ -20,10 +20,12 @@ _DISTURBANCE_BLOCK = 1000  # ticks of disturbance evaluated at once
 
 
 class SensorSample(NamedTuple):
-    """What the drivers measure at one tick: counts (n, 2) int64 and currents (n, 2) [A]."""
+    """What the drivers measure at one tick: counts (n, 2) int64, currents (n, 2) [A] and wheel
+    speeds (n, 2) [rad/s] (what a driver that measures speed, a VESC's ERPM, starts from)."""
 
     encoder_counts: np.ndarray
     currents_a: np.ndarray
+    wheel_speeds_rad_s: np.ndarray
 
 
 # One robot's fields in a truth row (after the time column), in truth_columns' order.
@@ -79,7 +81,7 @@ class PlantSimulator:
     def sense(self) -> SensorSample:
         """Driver measurements at the current tick (draws current-sensor noise)."""
         return SensorSample(self._encoders.counts(self.wheels[:, PHI]),
-                            self._current_sensor.measure(self.wheels[:, CUR]))
+                            self._current_sensor.measure(self.wheels[:, CUR]), self.wheels[:, VEL].copy())
 
     def truth_row(self, applied_v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """One ``truth.csv`` row: time, then per robot pose, wheel speeds, currents, voltages.

@@ -83,7 +83,7 @@ def test_firmware_frames_count_bad_frames_and_deliver_feedback(codec: RobotCanCo
     fw.accept(ra, rd)
     assert fw.feedback() is None  # one wheel only
     fw.accept(la, ld)
-    assert fw.feedback() == (10, -20, 0.5, -0.25)
+    assert fw.feedback() == (10, -20, 0.5, -0.25, 0.0, 0.0)  # no measured speeds on this bus
     assert fw.accept(ra, rd[:-1] + bytes([rd[-1] ^ 0xFF])) is None
     assert fw.accept(0x7FF, bytes(8)) is None
     assert fw.stats.bad_frames == 2
