@@ -27,7 +27,6 @@ import time
 import can
 import numpy as np
 
-from firmware_py.can_frames import FirmwareFrames
 from firmware_py.firmware import FirmwareCore, WheelFeedbackSample
 from firmware_py.ground_link import GroundLink, gain_parameters
 from firmware_py.mavlink_port import UdpMavlinkPort
@@ -36,12 +35,13 @@ from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_
 from firmware_py.neighbour_table import NeighbourTable
 from hil.canbus import open_bus, quiet_socketcand_client_logs
 from hil.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns
+from hil.driver_profiles import driver_profile
 from hil.fleet import firmware_config
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.scenario import GAIN_KEYS, load_scenario
 from hil.timing import LatencyStats
 from hil.zenoh_setup import open_client
-from protocols.can_codec import RobotCanCodec, Sync, WheelFeedback
+from protocols.can_codec import Sync
 from protocols.neighbour import NeighbourState
 
 NEIGHBOUR_WAIT_S = 5.0  # lockstep: a neighbour silent this long (wall) is given up as dead
@@ -59,8 +59,9 @@ class FirmwareProcess:
         self.scenario = load_scenario(args.scenario)
         self.config = firmware_config(self.scenario, self.robot)
         self.core = FirmwareCore(self.config)
-        self.codec = RobotCanCodec.load_file()
-        self.frames = FirmwareFrames(self.codec)
+        profile = driver_profile(self.scenario)  # the drivers' protocol: frame ids, codec, frame handling
+        self.codec = profile.codec()
+        self.frames = profile.firmware_frames(self.codec)
         quiet_socketcand_client_logs()
         self.bus = open_bus(args.bus_config(self.robot))
         self.session = open_client(args.router_port, credential=args.zenoh_credential())
@@ -164,7 +165,7 @@ class FirmwareProcess:
             decoded = self.frames.accept(msg.arbitration_id, bytes(msg.data))
             if isinstance(decoded, Sync):
                 return decoded
-            if isinstance(decoded, WheelFeedback):
+            if isinstance(decoded, self.frames.feedback_types):
                 self._feedback_rx_ns = monotonic_ns()
             msg = self.bus.recv(timeout=timeout_s)
         return None
@@ -172,12 +173,12 @@ class FirmwareProcess:
     def _drain_frames(self) -> None:
         """Real time: take every frame waiting, so the latest complete tick is the newest one."""
         while (msg := self.bus.recv(timeout=0.0)) is not None:
-            if isinstance(self.frames.accept(msg.arbitration_id, bytes(msg.data)), WheelFeedback):
+            if isinstance(self.frames.accept(msg.arbitration_id, bytes(msg.data)), self.frames.feedback_types):
                 self._feedback_rx_ns = monotonic_ns()
 
     def _send(self, right_v: float, left_v: float) -> None:
-        arb, data = self.frames.voltage_frame(right_v, left_v, enable=self.core.armed)
-        self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        for arb, data in self.frames.command_frames(right_v, left_v, enable=self.core.armed):
+            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=self.codec.is_extended(arb)))
         if self._feedback_rx_ns:
             self.feedback_to_voltage.add(monotonic_ns() - self._feedback_rx_ns)
 

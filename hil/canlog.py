@@ -8,7 +8,7 @@ record the same format with ``candump -L`` or ``can.Logger``. Lines look like
 - :func:`read_candump`: the frames of one log as ``can.Message`` objects,
   through python-can's ``LogReader`` (so any format it knows by suffix).
 - :func:`decode_log`: how many frames of each DBC message a log holds, and
-  how many do not decode with the project's codec (unknown id, extended id,
+  how many do not decode with the run's codec (unknown id, wrong id format,
   remote or error frame, wrong length, bad CRC, value out of range).
 - :class:`KernelBusRecorder`: where the buses are kernel SocketCAN
   interfaces (``vcanN``, ``canN``) and there is no medium to log them, a
@@ -35,6 +35,7 @@ import can
 from hil.busload import BusLoadMeter
 from hil.clock import monotonic_ns
 from protocols.can_codec import CanCodecError, RobotCanCodec
+from protocols.vesc_codec import VescCanCodec
 
 __all__ = ["KernelBusRecorder", "LogDecodeResult", "decode_log", "read_candump"]
 
@@ -80,11 +81,13 @@ class LogDecodeResult(NamedTuple):
     undecodable: int
 
 
-def decode_log(path: str | os.PathLike[str], codec: RobotCanCodec) -> LogDecodeResult:
+def decode_log(path: str | os.PathLike[str], codec: RobotCanCodec | VescCanCodec) -> LogDecodeResult:
     """Decode every frame of a log with ``codec``; count them by DBC message name.
 
-    Decoding is the codec's strict one (length, CRC and range checked), so
-    a frame counts as decodable only if the firmware would accept it. Unpack
+    ``codec`` is the run's driver profile's (``hil.driver_profiles``: ``robot.dbc``,
+    ``vesc.dbc``). Decoding is the codec's strict one (length, CRC and range checked,
+    and the id's format: 29-bit where the DBC says so, else 11-bit), so a frame counts
+    as decodable only if the firmware would accept it. Unpack
     as ``counts, undecodable = decode_log(path, codec)``.
 
     Raises
@@ -96,7 +99,8 @@ def decode_log(path: str | os.PathLike[str], codec: RobotCanCodec) -> LogDecodeR
     counts: Counter[str] = Counter()
     undecodable = 0
     for message in read_candump(path):
-        if message.is_extended_id or message.is_remote_frame or message.is_error_frame or message.is_fd:
+        if (message.is_extended_id != codec.is_extended(message.arbitration_id) or message.is_remote_frame
+                or message.is_error_frame or message.is_fd):
             undecodable += 1
             continue
         try:

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.driver_profiles import driver_profile
 from hil.scenario import Scenario
 
 SETTLE_S = 20.0  # objective (iii) is judged after this time
@@ -239,9 +240,10 @@ def all_passed(objectives: dict[str, dict[str, Any]]) -> bool:
 def voltage_figures(scenario: Scenario, view: TruthView) -> dict[str, Any]:
     """Saturation after the grace period and the voltage's tick-to-tick variation.
 
-    The figures are None when no tick lies in the window (``window_ticks`` 0).
+    The figures are None when no tick lies in the window (``window_ticks`` 0). The limit is
+    the most the scenario's drivers apply: the bus voltage, a VESC's duty limit times it.
     """
-    limit = scenario.nominal.bus_voltage_v
+    limit = driver_profile(scenario).voltage_limit_v
     late = view.t >= SATURATION_GRACE_S
     u = view.u[late]
     if not u.size:

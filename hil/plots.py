@@ -13,6 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hil.driver_profiles import driver_profile  # noqa: E402
 from hil.metrics import SETTLE_S, TruthView, _wrap, frame_heading, pair_kinds  # noqa: E402
 from hil.scenario import Scenario  # noqa: E402
 from hil.timing import cpu_per_tick_us  # noqa: E402
@@ -108,7 +109,7 @@ def _formation_errors(s: Scenario, v: TruthView, hx: np.ndarray, hy: np.ndarray,
 def _wheels(s: Scenario, v: TruthView, path: Path) -> Path:
     n = s.robot_count
     fig, axes = plt.subplots(n, 2, figsize=(11, 1.8 * n + 1), sharex=True, squeeze=False)
-    limit = s.nominal.bus_voltage_v
+    limit = driver_profile(s).voltage_limit_v
     for k in range(n):
         ax_u, ax_i = axes[k]
         ax_u.plot(v.t, v.u[:, k, 0], lw=0.5, label="right")

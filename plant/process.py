@@ -3,9 +3,12 @@
     python -m plant.process --scenario run/scenario.toml --run-dir run --mode lockstep \\
         --router-port 7447 --can-port 29536
 
-Lockstep (clock master): at tick k, for every robot, send its two wheel
-feedback frames (and, every 20 ms of simulated time, its driver status),
-then SYNC(k); wait for every live robot's voltage command of tick k (a
+Lockstep (clock master): at tick k, for every robot, send the frames its
+drivers send on that tick (the scenario's driver profile, ``hil.driver_profiles``:
+the reference drivers' two wheel feedback frames and, every 20 ms of simulated
+time, their status; a VESC's status messages at its rates), then SYNC(k); wait
+for every live robot's commands of tick k (the reference's voltage command, a
+VESC pair's two SET_DUTY; a
 robot silent for 2 s of wall time is marked dead and its driver's
 watchdog takes over); integrate to k+1. Real time: the same per tick, on
 absolute deadlines of the monotonic clock, applying whatever command
@@ -19,6 +22,7 @@ import json
 import os
 import sys
 import time
+from typing import Any
 
 import can
 import numpy as np
@@ -26,17 +30,16 @@ import numpy as np
 from firmware_py.neighbour_link import wait_ready
 from hil.canbus import open_bus, quiet_socketcand_client_logs, send_batch
 from hil.clock import monotonic_ns, sleep_until_ns
-from hil.fleet import build_plant, driver_config
+from hil.driver_profiles import driver_profile
+from hil.fleet import build_plant
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.rundir import write_truth_csv
 from hil.scenario import load_scenario
 from hil.timing import LatencyStats
 from hil.zenoh_setup import open_client
-from plant.driver import DriverPair
 from plant.simulator import truth_columns
-from protocols.can_codec import RobotCanCodec, Sync, wrap_uint32
+from protocols.can_codec import Sync, wrap_uint32
 
-STATUS_PERIOD_S = 0.02  # driver heartbeat at 50 Hz of simulated time (well inside the 50 ms watchdog)
 PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
 
 
@@ -46,15 +49,15 @@ class PlantRig:
     def __init__(self, args: RigArgs) -> None:
         self.args = args
         self.scenario = scenario = load_scenario(args.scenario)
-        self.codec = codec = RobotCanCodec.load_file()
+        profile = driver_profile(scenario)
+        self.codec = codec = profile.codec()
         self.n = n = scenario.robot_count
         self.plant = build_plant(scenario)
-        self.drivers = [DriverPair(codec, driver_config(scenario)) for _ in range(n)]
+        self.drivers = [profile.plant_drivers(codec) for _ in range(n)]
         quiet_socketcand_client_logs()
         self.buses = [open_bus(args.bus_config(k)) for k in range(n)]
-        self.cmd_id = codec.ids.motor_voltage_cmd
+        self.cmd_ids = profile.command_ids(codec)
         self.period_ns = scenario.period_ns
-        self.status_every = max(1, round(STATUS_PERIOD_S / (self.period_ns * 1e-9)))
         self.truth = np.empty((scenario.ticks, 1 + 9 * n))
         self.applied = np.zeros((n, 2))
         self.alive = [True] * n
@@ -69,20 +72,19 @@ class PlantRig:
         self.command_wait = LatencyStats()  # lockstep: waiting for every robot's command
 
     def send_feedback(self, tick: int) -> None:
-        """Every robot's wheel feedback (and periodic driver status), then SYNC(tick)."""
+        """Every robot's driver frames of this tick (feedback, status), then SYNC(tick)."""
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
         sample = self.plant.sense()
         t1 = monotonic_ns()
         self.physics_ns = t1 - t0
         counts, currents = sample.encoder_counts.tolist(), sample.currents_a.tolist()
+        speeds = sample.wheel_speeds_rad_s.tolist()
+        extended = self.codec.is_extended
         sync = _msg(*self.codec.encode(Sync(wrap_uint32(tick), wrap_uint32(now_ns // 1000))))
-        status_tick = tick % self.status_every == 0
         for k, bus in enumerate(self.buses):
-            driver = self.drivers[k]
-            batch = [_msg(arb, data) for arb, data in driver.feedback_frames(counts[k], currents[k])]
-            if status_tick:
-                batch.extend(_msg(arb, data) for arb, data in driver.status_frames(now_ns))
+            batch = [_msg(arb, data, extended(arb))
+                     for arb, data in self.drivers[k].tick_frames(tick, now_ns, counts[k], currents[k], speeds[k])]
             batch.append(sync)
             send_batch(bus, batch)
             self.sent_ns[k] = monotonic_ns()
@@ -93,7 +95,7 @@ class PlantRig:
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
         for k, bus in enumerate(self.buses):
-            if _await_command(bus, self.drivers[k], self.cmd_id, now_ns, timeout_s if self.alive[k] else 0.0):
+            if _await_command(bus, self.drivers[k], self.cmd_ids, now_ns, timeout_s if self.alive[k] else 0.0):
                 self.latency[k].add(monotonic_ns() - self.sent_ns[k])
                 continue
             self.missing[k] += 1
@@ -107,7 +109,7 @@ class PlantRig:
         """Real time: take whatever commands arrived since the last tick."""
         now_ns = tick * self.period_ns
         for k, bus in enumerate(self.buses):
-            if not _drain_commands(bus, self.drivers[k], self.cmd_id, now_ns):
+            if not _drain_commands(bus, self.drivers[k], self.cmd_ids, now_ns):
                 self.missing[k] += 1
 
     def integrate(self, tick: int) -> None:
@@ -204,27 +206,30 @@ def _realtime_ticks(rig: PlantRig, ticks: int, epoch_ns: int):  # noqa: ANN202
         yield tick
 
 
-def _msg(arbitration_id: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+def _msg(arbitration_id: int, data: bytes, extended: bool = False) -> can.Message:
+    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended)
 
 
-def _await_command(bus: can.BusABC, drivers: DriverPair, cmd_id: int, now_ns: int, timeout_s: float) -> bool:
-    """Lockstep: read until this robot's voltage command of the tick arrives, or time out."""
+def _await_command(bus: can.BusABC, drivers: Any, cmd_ids: frozenset[int], now_ns: int, timeout_s: float) -> bool:
+    """Lockstep: read until each of this robot's command frames of the tick has arrived, or time out."""
     deadline = time.monotonic() + timeout_s
+    waiting = set(cmd_ids)
     while True:
         msg = bus.recv(timeout=max(deadline - time.monotonic(), 0.0))
         if msg is None:
             return False
-        if msg.arbitration_id == cmd_id:
+        if msg.arbitration_id in waiting:
             drivers.receive(msg.arbitration_id, bytes(msg.data), now_ns)  # a refused one is counted there
-            return True
+            waiting.discard(msg.arbitration_id)
+            if not waiting:
+                return True
 
 
-def _drain_commands(bus: can.BusABC, drivers: DriverPair, cmd_id: int, now_ns: int) -> bool:
+def _drain_commands(bus: can.BusABC, drivers: Any, cmd_ids: frozenset[int], now_ns: int) -> bool:
     """Real time: take every command that arrived since the last tick; the last valid one counts."""
     got = False
     while (msg := bus.recv(timeout=0.0)) is not None:
-        if msg.arbitration_id == cmd_id:
+        if msg.arbitration_id in cmd_ids:
             got = drivers.receive(msg.arbitration_id, bytes(msg.data), now_ns) or got
     return got
 

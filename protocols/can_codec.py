@@ -541,6 +541,10 @@ class RobotCanCodec:
             raise UnknownFrameError(arbitration_id) from None
         return decoder(data)
 
+    def is_extended(self, arbitration_id: int) -> bool:
+        """Whether the frame with this id is sent with a 29-bit id: never on this bus."""
+        return False
+
     @property
     def current_sense_limit_a(self) -> float:
         """The largest current magnitude [A] a feedback frame carries (its DBC range): what a

@@ -23,6 +23,8 @@ PURE = [
     *_pure_files("plant"),
     ROOT / "protocols" / "can_layout.py",
     ROOT / "protocols" / "can_codec.py",
+    ROOT / "protocols" / "vesc_codec.py",
+    ROOT / "hil" / "driver_profiles.py",
     ROOT / "protocols" / "neighbour.py",
     ROOT / "hil" / "metrics.py",
     ROOT / "hil" / "busload.py",

@@ -1,0 +1,57 @@
+"""The VESC driver profile on the rig: lockstep equals in-process bit for bit, candump logs decode with vesc.dbc."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+from hil.canlog import decode_log, read_candump
+from hil.inprocess import run_inprocess
+from hil.launcher import run_rig
+from hil.scenario import load_scenario
+from protocols.vesc_codec import VescCanCodec
+
+pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
+CODEC = VescCanCodec.load_file()
+
+
+def _assert_all_gone(pids: dict[str, int]) -> None:
+    deadline = time.monotonic() + 10
+    for name, pid in pids.items():
+        while True:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            if time.monotonic() > deadline:
+                os.kill(pid, 9)
+                pytest.fail(f"{name} (pid {pid}) was left running")
+            time.sleep(0.05)
+
+
+def test_vesc_lockstep_matches_inprocess_and_its_candump_logs_decode_with_the_vesc_dbc(tmp_path) -> None:  # noqa: ANN001
+    s = load_scenario().with_overrides(duration_s=0.6, driver_profile="vesc")
+    outcome = run_rig(s, "lockstep", tmp_path, progress=False)
+    _assert_all_gone(outcome.children)
+    assert outcome.failure is None, outcome.failure
+    reference = run_inprocess(s, progress=False)
+    assert outcome.record is not None
+    assert np.array_equal(outcome.record.truth, reference.truth)  # bit for bit
+    assert [r["output_digest"] for r in outcome.record.timing["robots"]] == \
+        [f["output_digest"] for f in reference.firmware_stats]
+    assert all(r["bad_frames"] == 0 for r in outcome.record.timing["robots"])
+    status_4_ticks = len(range(0, s.ticks, 10))  # STATUS_4 at 50 Hz of the 500 Hz ticks
+    for k in range(s.robot_count):
+        log = tmp_path / "can" / f"vcan{k}.log"
+        result = decode_log(log, CODEC)
+        assert result.undecodable == 0
+        for side in ("Right", "Left"):
+            assert result.counts[f"VescSetDuty{side}"] == s.ticks  # one duty command per wheel per tick
+            assert result.counts[f"VescStatus{side}"] == result.counts[f"VescStatus5{side}"] == s.ticks
+            assert result.counts[f"VescStatus4{side}"] == status_4_ticks
+        assert result.counts["Sync"] == s.ticks
+        frames = read_candump(log)
+        assert all(m.is_extended_id == (m.arbitration_id != CODEC.ids.sync) for m in frames)
