@@ -19,6 +19,11 @@ Targets (one per parser; the CAN entry is one per profile of :data:`CAN_PROFILES
     ``FrameLengthError``, ``FrameCrcError``, ``SignalRangeError`` from
     ``decode``; nothing from the other two. An accepted frame must re-encode
     to a frame that decodes to the same message, and the three must agree.
+``can-vesc``
+    The same for the VESC bus (``protocols/vesc.dbc``): ``VescCanCodec.decode``,
+    ``VescFirmwareFrames.accept``, ``VescPair.receive``; documented
+    ``UnknownFrameError``, ``FrameLengthError``, ``SignalRangeError`` (no CRC); the
+    emulated VESCs never apply more than their duty limit.
 ``neighbour``
     A Zenoh sample as the firmware takes it: ``robot_id_from_key`` of the key,
     ``unpack_state`` of the payload. Documented: ``KeyExpressionError``,
@@ -120,9 +125,11 @@ from firmware_py.mavlink_vehicle import (
     ParamSpec,
     SetMode,
 )
+from firmware_py.vesc_frames import VescFirmwareFrames
 from hil.scenario import ScenarioError, load_scenario, parse_scenario
 from hil.vcan_medium import RAW_HOLD_OFF_S, VcanMedium, _Client
 from plant.driver import DriverConfig, DriverPair
+from plant.vesc import VescConfig, VescPair
 from protocols.can_codec import (
     DriverFault,
     DriverState,
@@ -151,6 +158,7 @@ from protocols.neighbour import (
     state_key,
     unpack_state,
 )
+from protocols.vesc_codec import SetDuty, VescCanCodec, VescStatus, VescStatus4, VescStatus5
 
 __all__ = [
     "CAN_PROFILES",
@@ -649,7 +657,76 @@ class RobotProfile(CanProfile):
             raise OracleViolation("DriverPair.receive", "took a frame that is not a valid voltage command")
 
 
-CAN_PROFILES: dict[str, Callable[[], CanProfile]] = {"robot": RobotProfile}
+class VescProfile(CanProfile):
+    """The VESC bus, ``protocols/vesc.dbc``: ``VescCanCodec``, ``VescFirmwareFrames``, ``VescPair``."""
+
+    name = "vesc"
+    covers = ("CAN profile vesc (protocols/vesc.dbc): VescCanCodec.decode, VescFirmwareFrames.accept (firmware), "
+              "VescPair.receive (plant)")
+    decode_errors = (UnknownFrameError, FrameLengthError, SignalRangeError)
+
+    def __init__(self) -> None:
+        self._codec = VescCanCodec.load_file()
+        ids = self._codec.ids
+        self._ids = (ids.sync, ids.set_duty_right, ids.set_duty_left, ids.status_right, ids.status_left,
+                     ids.status_4_right, ids.status_4_left, ids.status_5_right, ids.status_5_left)
+        self._now_ns = 0
+
+    def codec(self) -> VescCanCodec:
+        return self._codec
+
+    def frame_ids(self) -> tuple[int, ...]:
+        return self._ids
+
+    def valid_frame(self, rng: random.Random) -> tuple[int, bytes]:
+        kind = rng.randrange(5)
+        wheel = rng.choice((Wheel.RIGHT, Wheel.LEFT))
+        int32 = rng.choice((0, -(2**31), 2**31 - 1, rng.randrange(-(2**31), 2**31)))
+        message: Sync | SetDuty | VescStatus | VescStatus4 | VescStatus5
+        if kind == 0:
+            message = Sync(rng.choice((0, 1, 0xFFFF_FFFF, rng.randrange(2**32))), rng.randrange(2**32))
+        elif kind == 1:
+            message = SetDuty(wheel, _pick_float(rng, -1.0, 1.0, 1e-5))
+        elif kind == 2:
+            message = VescStatus(wheel, int32, _pick_float(rng, -3276.8, 3276.7, 0.1),
+                                 _pick_float(rng, -1.0, 1.0, 1e-3))
+        elif kind == 3:
+            temp_fet, temp_motor, current_in = (_pick_float(rng, -3276.8, 3276.7, 0.1) for _ in range(3))
+            message = VescStatus4(wheel, temp_fet, temp_motor, current_in, _pick_float(rng, -655.36, 655.34, 0.02))
+        else:
+            message = VescStatus5(wheel, int32, _pick_float(rng, -3276.8, 3276.7, 0.1))
+        return self._codec.encode(message)
+
+    def fix_up(self, arbitration_id: int, data: bytearray) -> None:
+        """The VESC protocol has no CRC: nothing to repair."""
+
+    def new_consumers(self) -> tuple[VescFirmwareFrames, VescPair]:
+        return (VescFirmwareFrames(self._codec, 20.0, 7, 12.0, 0.95),
+                VescPair(self._codec, VescConfig(bus_voltage_v=12.0, gear_ratio=20.0)))
+
+    def check_consumers(self, consumers: tuple[VescFirmwareFrames, VescPair], arbitration_id: int, data: bytes,
+                        decoded: object | None) -> None:
+        frames, vescs = consumers
+        commands = self._codec.ids.commands
+        got = frames.accept(arbitration_id, data)
+        if arbitration_id in commands:
+            if got is not None:
+                raise OracleViolation("VescFirmwareFrames.accept", f"took its own SET_DUTY as feedback: {got!r}")
+        elif got != decoded:
+            raise OracleViolation("VescFirmwareFrames.accept", f"returned {got!r} where decode gives {decoded!r}")
+        self._now_ns += 1_000_000
+        valid = vescs.receive(arbitration_id, data, self._now_ns)
+        if valid is not True and valid is not False:
+            raise OracleViolation("VescPair.receive", f"returned {valid!r}, not a bool")
+        if valid and (arbitration_id not in commands or decoded is None):
+            raise OracleViolation("VescPair.receive", "took a frame that is not a valid SET_DUTY")
+        right, left = vescs.output(self._now_ns)
+        limit = 0.95 * 12.0 + 1e-9
+        if not (abs(right) <= limit and abs(left) <= limit):
+            raise OracleViolation("VescPair.output", f"applies {right!r}, {left!r} V, beyond the duty limit")
+
+
+CAN_PROFILES: dict[str, Callable[[], CanProfile]] = {"robot": RobotProfile, "vesc": VescProfile}
 """Every CAN profile to fuzz, by name, one target each (``can-<name>``): a new codec is one more entry."""
 
 
