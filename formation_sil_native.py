@@ -46,7 +46,9 @@ COMPILED: tuple[str, ...] = (
     "firmware_py.geometry",
     "firmware_py.law",
     "firmware_py.paths",
+    "firmware_py.vesc_frames",
     "plant.driver",
+    "plant.vesc",
 )
 """Modules ``setup.py`` compiles: the per-tick pure maths and protocol state."""
 

@@ -41,7 +41,6 @@ class FrameStats:
 class FirmwareFrames:
     """Decode driver feedback, encode voltage commands with a rolling counter."""
 
-    feedback_types: tuple[type, ...] = (WheelFeedback,)  # the messages that carry a wheel's feedback
 
     def __init__(self, codec: RobotCanCodec) -> None:
         self._codec = codec
@@ -52,6 +51,11 @@ class FirmwareFrames:
         self._left: WheelFeedback | None = None
         self.stats = FrameStats()
         self.synced_sample: tuple[int, WheelFeedbackSample | None] | None = None  # (tick, feedback) at SYNC
+
+    @staticmethod
+    def is_feedback(message: object) -> bool:
+        """Whether a message ``accept`` returned carries a wheel's feedback."""
+        return isinstance(message, WheelFeedback)
 
     def accept(self, arbitration_id: int, data: bytes) -> object | None:
         """Take one received frame; returns the decoded message, or None if refused."""

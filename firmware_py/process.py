@@ -165,7 +165,7 @@ class FirmwareProcess:
             decoded = self.frames.accept(msg.arbitration_id, bytes(msg.data))
             if isinstance(decoded, Sync):
                 return decoded
-            if isinstance(decoded, self.frames.feedback_types):
+            if self.frames.is_feedback(decoded):
                 self._feedback_rx_ns = monotonic_ns()
             msg = self.bus.recv(timeout=timeout_s)
         return None
@@ -173,7 +173,7 @@ class FirmwareProcess:
     def _drain_frames(self) -> None:
         """Real time: take every frame waiting, so the latest complete tick is the newest one."""
         while (msg := self.bus.recv(timeout=0.0)) is not None:
-            if isinstance(self.frames.accept(msg.arbitration_id, bytes(msg.data)), self.frames.feedback_types):
+            if self.frames.is_feedback(self.frames.accept(msg.arbitration_id, bytes(msg.data))):
                 self._feedback_rx_ns = monotonic_ns()
 
     def _send(self, right_v: float, left_v: float) -> None:

@@ -1,8 +1,8 @@
 """The firmware's side of a VESC bus: status frames in, typed samples out, duty commands back.
 
 The VESC profile's counterpart of :mod:`firmware_py.can_frames`, with the same
-interface (``accept``, ``feedback``, ``synced_sample``, ``command_frames``,
-``stats``). A wheel's feedback is its VESC's tachometer (``CAN_PACKET_STATUS_5``,
+interface (``accept``, ``is_feedback``, ``feedback``, ``synced_sample``,
+``command_frames``, ``stats``). A wheel's feedback is its VESC's tachometer (``CAN_PACKET_STATUS_5``,
 6 steps per electrical revolution) and ERPM and motor current
 (``CAN_PACKET_STATUS``); the command to each wheel is ``CAN_PACKET_SET_DUTY`` with
 duty = voltage / input voltage (the last ``STATUS_5`` input voltage; the nominal
@@ -41,7 +41,6 @@ class VescFirmwareFrames:
         The VESCs' duty limit; commands are held within it.
     """
 
-    feedback_types: tuple[type, ...] = (VescStatus, VescStatus5)
 
     def __init__(self, codec: VescCanCodec, gear_ratio: float, pole_pairs: int,
                  nominal_bus_voltage_v: float, max_duty: float) -> None:
@@ -56,6 +55,11 @@ class VescFirmwareFrames:
         self.status_4: list[VescStatus4 | None] = [None, None]
         self.stats = FrameStats()
         self.synced_sample: tuple[int, WheelFeedbackSample | None] | None = None  # (tick, feedback) at SYNC
+
+    @staticmethod
+    def is_feedback(message: object) -> bool:
+        """Whether a message ``accept`` returned carries a wheel's feedback."""
+        return isinstance(message, (VescStatus, VescStatus5))
 
     def accept(self, arbitration_id: int, data: bytes) -> object | None:
         """Take one received frame; returns the decoded message, or None if refused."""

@@ -11,7 +11,7 @@ and uses only this interface, so the protocol is one seam:
   (``receive``, ``output``, ``tick_frames``, ``watchdog_trips``, ``rejected_commands``);
 - ``command_ids(codec)``: the frames a firmware sends each period (lockstep waits for all);
 - ``firmware_frames(codec)``: the firmware's frame handler (``accept``, ``feedback``,
-  ``synced_sample``, ``command_frames``, ``feedback_types``, ``stats``);
+  ``synced_sample``, ``command_frames``, ``is_feedback``, ``stats``);
 - ``counts_per_wheel_rev``, ``wheel_sensing``, ``voltage_limit_v``: what the plant's
   position sensor resolves, how the firmware's estimator reads it, and the most
   voltage the drivers can apply (the law's limit, and the voltage objective's).
@@ -183,7 +183,7 @@ class VescProfile(DriverProfile):
 
     @property
     def voltage_limit_v(self) -> float:
-        return self.scenario.drivers.vesc_max_duty * self.scenario.nominal.bus_voltage_v
+        return self.scenario.drivers.voltage_limit_v(self.scenario.nominal.bus_voltage_v)
 
 
 PROFILES: dict[str, type[DriverProfile]] = {"reference": ReferenceProfile, "vesc": VescProfile}

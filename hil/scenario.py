@@ -272,6 +272,11 @@ class DriverSettings:
     vesc_max_duty: float = 0.95
     vesc_abs_current_max_a: float = 130.0
 
+    def voltage_limit_v(self, bus_voltage_v: float) -> float:
+        """The most voltage [V] these drivers apply from ``bus_voltage_v``: all of it (reference),
+        or the duty limit's share (a VESC). The law saturates there and its gains are designed for it."""
+        return bus_voltage_v * (self.vesc_max_duty if self.profile == "vesc" else 1.0)
+
 
 _MAVLINK_DEFAULTS: dict[str, Any] = {
     "enabled": True, "ground_port": 14550, "heartbeat_hz": 1.0, "position_hz": 10.0, "status_hz": 1.0,
@@ -373,7 +378,7 @@ class Scenario:
     def gain_origins(self) -> dict[str, str]:
         """Where each gain came from: the scenario's ``[gains]``, or derived from the nominal robot."""
         given = {name: getattr(self.gains, name) for name in self.gains_given}
-        return resolve_gains(_loop_scales(self.nominal, self.control_rate_hz), given)[1]
+        return resolve_gains(_loop_scales(self.nominal, self.control_rate_hz, self.drivers), given)[1]
 
     # ----- derived quantities -----
     @property
@@ -454,6 +459,15 @@ class Scenario:
         if "driver_profile" in changes:
             profile = _check("drivers.profile", changes.pop("driver_profile"), _DRIVERS["profile"])
             changes["drivers"] = replace(changes.get("drivers", self.drivers), profile=profile)
+        if "drivers" in changes and "gains" not in changes:
+            # The gains the file did not set are designed for the voltage the drivers apply.
+            given = {name: getattr(self.gains, name) for name in self.gains_given}
+            try:
+                changes["gains"] = resolve_gains(_loop_scales(self.nominal, self.control_rate_hz,
+                                                              changes["drivers"]), given)[0]
+                _check_designed_gains(changes["gains"], given)
+            except ValueError as exc:
+                raise ScenarioError(str(exc)) from exc
         scenario = replace(self, **changes)
         _check_consistency(scenario)
         return scenario
@@ -502,8 +516,10 @@ def _current_sense_limit_a() -> float:
     return RobotCanCodec.load_file().current_sense_limit_a
 
 
-def _loop_scales(nominal: RobotParams, control_rate_hz: float) -> LoopScales:
-    return LoopScales.of(nominal, control_rate_hz, _current_sense_limit_a())
+def _loop_scales(nominal: RobotParams, control_rate_hz: float, drivers: DriverSettings) -> LoopScales:
+    """The scales the gains are designed from: the nominal robot with the voltage its drivers apply."""
+    usable = replace(nominal, bus_voltage_v=drivers.voltage_limit_v(nominal.bus_voltage_v))
+    return LoopScales.of(usable, control_rate_hz, _current_sense_limit_a())
 
 
 def _path_table(raw: Any) -> dict[str, Any]:
@@ -619,7 +635,7 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
             bus_voltage_v=rob["bus_voltage_v"],
         )
         given = {name: gains[name] for name in raw.get("gains", {})}  # the rest: designed for this robot
-        dgains = resolve_gains(_loop_scales(nominal, top["control_rate_hz"]), given)[0]
+        dgains = resolve_gains(_loop_scales(nominal, top["control_rate_hz"], drivers), given)[0]
         _check_designed_gains(dgains, given)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc

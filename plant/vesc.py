@@ -94,8 +94,6 @@ class VescConfig:
 class _Vesc:
     """One controller's state."""
 
-    __slots__ = ("duty_set", "last_valid_ns", "timed_out", "fault", "fault_until_ns", "duty_now")
-
     def __init__(self) -> None:
         self.duty_set = 0.0
         self.last_valid_ns: int | None = None
