@@ -124,3 +124,16 @@ def test_profiles_are_the_scenarios_and_overrides_are_checked() -> None:
     text = s.to_toml().replace("vesc_status_rate_hz = 500.0", "vesc_status_rate_hz = 300.0")
     with pytest.raises(ScenarioError, match="vesc_status_rate_hz' must divide"):
         parse_scenario(text)
+
+
+def test_drivers_option_on_run_compare_and_montecarlo() -> None:
+    from hil.cli import _scenario_from, build_parser
+
+    for command in ("run", "compare", "montecarlo"):
+        args = build_parser().parse_args([command, "--drivers", "vesc", "--duration", "1"])
+        s = _scenario_from(args)
+        assert s.drivers.profile == "vesc"
+        assert parse_scenario(s.to_toml()).drivers == s.drivers  # what compare's workers are handed
+    design = load_scenario().gains
+    vesc = load_scenario().with_overrides(driver_profile="vesc").gains
+    assert vesc.wheel_speed_limit_rad_s == pytest.approx(0.95 * design.wheel_speed_limit_rad_s)
