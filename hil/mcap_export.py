@@ -86,11 +86,11 @@ from google.protobuf.message_factory import GetMessageClass
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_protobuf.schema import build_file_descriptor_set
 
+from hil.driver_profiles import driver_profile
 from hil.mcap_writer import McapFile
 from hil.metrics import SETTLE_S, ZETA_BEARING_RAD, ZETA_DISTANCE_M, TruthView, frame_heading, pair_kinds
 from hil.rundir import RunDirectoryError, read_run_directory
 from hil.scenario import Scenario
-from protocols.can_codec import RobotCanCodec
 from protocols.can_layout import CRC_SIGNAL, CanCodecError, MessageLayout, compile_message
 
 __all__ = ["DEFAULT_NAME", "LAYOUT_RESOURCE", "SCENE_RATE_HZ", "layout_path", "main", "write_mcap"]
@@ -100,7 +100,8 @@ LAYOUT_RESOURCE = "foxglove_layout.json"
 SCENE_RATE_HZ = 50.0  # /scene/formation; a 3D view gains nothing from the 500 Hz control rate
 WORLD = "world"
 PROFILE = "formation-sil"
-_PLANT_SENDERS = frozenset({"Plant", "DriverRight", "DriverLeft"})  # frames sent before their tick's SYNC
+# Frames sent before their tick's SYNC: the plant's and the drivers' it emulates (reference, VESC).
+_PLANT_SENDERS = frozenset({"Plant", "DriverRight", "DriverLeft", "VescRight", "VescLeft"})
 _UINT32 = 1 << 32
 _NS = 1_000_000_000
 
@@ -180,8 +181,9 @@ class _Schemas:
 
 
 @cache
-def _schemas() -> _Schemas:
-    """The project's protobuf classes: its own messages, and one per DBC message (built once)."""
+def _schemas(dbc_name: str = "robot.dbc") -> _Schemas:
+    """The project's protobuf classes: its own messages, and one per message of the run's DBC
+    (``protocols/<dbc_name>``, its driver profile's; built once per DBC)."""
     pool = descriptor_pool.DescriptorPool()
     pool.AddSerializedFile(timestamp_pb2.DESCRIPTOR.serialized_pb)
     own = descriptor_pb2.FileDescriptorProto(name="formation_sil/export.proto", package="formation_sil",
@@ -189,13 +191,21 @@ def _schemas() -> _Schemas:
     for name, fields in _OWN_MESSAGES.items():
         _add_message(own, name, fields)
     pool.Add(own)
-    codec = RobotCanCodec.load_file()
-    dbc = descriptor_pb2.FileDescriptorProto(name="formation_sil/robot_dbc.proto", package="formation_sil.dbc",
-                                             syntax="proto3", dependency=["google/protobuf/timestamp.proto"])
+    import cantools.database  # deferred: importing cantools pulls in python-can
+    from cantools.database.can import Database as CanDatabase
+
+    database = cantools.database.load_string(resources.files("protocols").joinpath(dbc_name).read_text(
+        encoding="utf-8"), database_format="dbc", strict=True)
+    if not isinstance(database, CanDatabase):
+        raise CanCodecError(f"protocols/{dbc_name} is not a CAN database")
+    dbc = descriptor_pb2.FileDescriptorProto(name=f"formation_sil/{dbc_name.replace('.', '_')}.proto",
+                                             package="formation_sil.dbc", syntax="proto3",
+                                             dependency=["google/protobuf/timestamp.proto"])
     plans = []
-    for message in codec.database.messages:
+    for message in database.messages:
         order = [s.name for s in message.signals if s.name != CRC_SIGNAL]
-        layout = compile_message(message, order, crc_required=len(order) < len(message.signals))
+        layout = compile_message(message, order, crc_required=len(order) < len(message.signals),
+                                 extended_allowed=True)
         fields = [("timestamp", _TS), ("bus", _STR), ("plant_tick", _I64)]
         choices = []
         for spec in layout.signals:
@@ -219,7 +229,7 @@ def _schemas() -> _Schemas:
         pool.FindMessageTypeByName(f"formation_sil.dbc.{layout.name}")),
         tuple(spec.name for spec in layout.signals), choices, plant_side)
         for layout, choices, plant_side in plans}
-    return _Schemas(own_classes, frames, codec.ids.sync)
+    return _Schemas(own_classes, frames, database.get_message_by_name("Sync").frame_id)
 
 
 # --------------------------------------------------------------------------- writing
@@ -631,8 +641,8 @@ def _ts(ns: int) -> dict[str, int]:
 class _BusExport:
     """One bus's channels: each frame raw on ``/can/BUS/raw`` and, when it decodes, on ``/can/BUS/NAME``."""
 
-    def __init__(self, out: _Out, bus: str) -> None:
-        schemas = _schemas()
+    def __init__(self, out: _Out, bus: str, dbc_name: str) -> None:
+        schemas = _schemas(dbc_name)
         self.out, self.bus = out, bus
         self.dbc, self.sync_id = schemas.dbc, schemas.sync_id
         self.raw_cls = schemas.own["CanFrame"]
@@ -641,10 +651,10 @@ class _BusExport:
 
     def decode(self, frame: _Frame) -> tuple[_DbcFrame | None, tuple[Any, ...] | None, str]:
         """The frame's DBC message and values, or why it does not decode."""
-        if frame.extended or frame.remote or frame.error:
+        if frame.remote or frame.error:
             return None, None, "not a classic data frame"
         spec = self.dbc.get(frame.can_id)
-        if spec is None:
+        if spec is None or spec.layout.is_extended != frame.extended:
             return None, None, f"unknown arbitration id 0x{frame.can_id:03X}"
         try:
             return spec, spec.layout.unpack(frame.data), ""
@@ -753,7 +763,9 @@ def write_mcap(run_dir: Path, out: Path | None = None, *, scene_rate_hz: float =
         with open(partial, "wb") as stream:
             mcap = _Out(stream)
             streams = [_truth_batches(mcap, run, timing, scene_every)]
-            streams += [_BusExport(mcap, bus).batches(frames, s.period_ns) for bus, frames in bus_frames.items()]
+            dbc_name = driver_profile(s).dbc
+            streams += [_BusExport(mcap, bus, dbc_name).batches(frames, s.period_ns)
+                        for bus, frames in bus_frames.items()]
             add = mcap.writer.add_message
             for t_ns, records in heapq.merge(*streams, key=itemgetter(0)):
                 for channel_id, data, publish_ns in records:

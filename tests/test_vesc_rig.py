@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import os
 import time
+from collections import Counter
 
 import numpy as np
 import pytest
 
+from mcap.reader import SeekingReader
+from mcap_protobuf.decoder import DecoderFactory
+
 from hil.canlog import decode_log, read_candump
 from hil.inprocess import run_inprocess
 from hil.launcher import run_rig
+from hil.mcap_export import write_mcap
+from hil.rundir import write_run_directory
 from hil.scenario import load_scenario
 from protocols.vesc_codec import VescCanCodec
 
@@ -55,3 +61,14 @@ def test_vesc_lockstep_matches_inprocess_and_its_candump_logs_decode_with_the_ve
         assert result.counts["Sync"] == s.ticks
         frames = read_candump(log)
         assert all(m.is_extended_id == (m.arbitration_id != CODEC.ids.sync) for m in frames)
+    # The MCAP export decodes the VESC frames with vesc.dbc too, each on the simulated axis.
+    write_run_directory(outcome.record, tmp_path, plots=False, truth_written=True)
+    topics: Counter[str] = Counter()
+    with open(write_mcap(tmp_path), "rb") as f:
+        reader = SeekingReader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, _, decoded in reader.iter_decoded_messages():
+            topics[channel.topic] += 1
+            if channel.topic == "/can/vcan1/raw":
+                assert decoded.decode_error == "", decoded
+    assert topics["/can/vcan1/VescStatusRight"] == topics["/can/vcan1/VescSetDutyLeft"] == s.ticks
+    assert topics["/can/vcan1/VescStatus4Left"] == status_4_ticks
