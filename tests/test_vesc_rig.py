@@ -8,7 +8,6 @@ from collections import Counter
 
 import numpy as np
 import pytest
-
 from mcap.reader import SeekingReader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -72,3 +71,18 @@ def test_vesc_lockstep_matches_inprocess_and_its_candump_logs_decode_with_the_ve
                 assert decoded.decode_error == "", decoded
     assert topics["/can/vcan1/VescStatusRight"] == topics["/can/vcan1/VescSetDutyLeft"] == s.ticks
     assert topics["/can/vcan1/VescStatus4Left"] == status_4_ticks
+
+
+def test_vesc_real_time_run_sends_and_decodes(tmp_path) -> None:  # noqa: ANN001
+    s = load_scenario().with_overrides(duration_s=1.0, driver_profile="vesc")
+    outcome = run_rig(s, "realtime", tmp_path, progress=False)
+    _assert_all_gone(outcome.children)
+    assert outcome.failure is None, outcome.failure
+    assert outcome.record is not None
+    assert all(r["bad_frames"] == 0 and r["non_finite_outputs"] == 0 for r in outcome.record.timing["robots"])
+    for k in range(s.robot_count):
+        result = decode_log(tmp_path / "can" / f"vcan{k}.log", CODEC)
+        assert result.undecodable == 0
+        assert result.counts["Sync"] == result.counts["VescStatus5Left"] == s.ticks  # the plant never skips a tick
+        # The firmware sends both wheels' duty in every cycle it runs (a loaded machine skips some).
+        assert result.counts["VescSetDutyRight"] == result.counts["VescSetDutyLeft"] > 0
