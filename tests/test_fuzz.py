@@ -24,7 +24,8 @@ from firmware_py.mavlink_vehicle import MavlinkConfig, MavlinkVehicle, Parameter
 from hil.scenario import ScenarioError, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-SHORT_RUN = {"can-robot": 3000, "can-vesc": 3000, "neighbour": 3000, "mavlink": 3000, "socketcand": 3000, "scenario": 2000}
+SHORT_RUN = {"can-robot": 3000, "can-vesc": 3000, "neighbour": 3000, "mavlink": 3000, "socketcand": 3000,
+             "scenario": 2000}
 
 # Parser bugs the fuzzer found and that are not fixed yet (signature patterns), each with a strict
 # xfail reproducer below; none today. Fixed since, their reproducers now plain tests below: tomllib's
