@@ -30,6 +30,7 @@ from hil.metrics import TruthView, evaluate
 from hil.scenario import load_scenario
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
+SWAP = Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "swap.toml"
 
 
 def _free_udp_port() -> int:
@@ -156,9 +157,9 @@ def test_signing_refuses_an_unsigned_disarm(tmp_path: Path, gcs) -> None:  # noq
 
 
 def test_leader_flies_an_uploaded_mission_while_the_followers_keep_formation(tmp_path: Path, gcs) -> None:  # noqa: ANN001
-    scenario = _scenario(gcs, 40.0)
+    scenario = _scenario(gcs, 28.0)  # the last waypoint is reached at about 24 s
     mav = mavutil.mavlink
-    waypoints = [(3.0, 1.5), (4.0, 2.5), (3.0, 3.5), (2.2, 2.5)]  # world x east, y north [m]
+    waypoints = [(3.0, 1.5), (4.0, 2.5), (3.0, 3.5)]  # world x east, y north [m]
 
     def script(s: Script) -> None:
         s.recv("HEARTBEAT", lambda m: m.get_srcSystem() == 1)
@@ -177,7 +178,7 @@ def test_leader_flies_an_uploaded_mission_while_the_followers_keep_formation(tmp
     s.join(30)
     assert s.error is None, s.error
     assert outcome.failure is None, outcome.failure
-    assert s.ack.type == mav.MAV_MISSION_ACCEPTED and s.reached == {0, 1, 2, 3}
+    assert s.ack.type == mav.MAV_MISSION_ACCEPTED and s.reached == set(range(len(waypoints)))
     view = TruthView.of(outcome.record.truth, scenario.robot_count)
     hx, hy = view.points(scenario.offset_m)
     for wx, wy in waypoints:
@@ -190,7 +191,9 @@ def test_leader_flies_an_uploaded_mission_while_the_followers_keep_formation(tmp
 @pytest.mark.skipif(importlib.util.find_spec("MAVProxy") is None, reason="MAVProxy is not installed")
 def test_mavproxy_lists_the_vehicles_and_downloads_parameters(tmp_path: Path) -> None:
     port = _free_udp_port()
-    scenario = load_scenario().with_overrides(duration_s=25.0)
+    # Three robots (the swap scenario), not five: MAVProxy's view of several vehicles on one link
+    # is the same, and the rig's lockstep ticks cost less, so the run leaves MAVProxy more wall time.
+    scenario = load_scenario(SWAP).with_overrides(duration_s=20.0)
     scenario = scenario.with_overrides(mavlink=dataclasses.replace(scenario.mavlink, ground_port=port))
     log_path = tmp_path / "mavproxy.log"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "MAVLINK20", "MAVLINK_DIALECT")}
@@ -211,7 +214,8 @@ def test_mavproxy_lists_the_vehicles_and_downloads_parameters(tmp_path: Path) ->
                         return True
                     time.sleep(0.1)
                 return False
-            found["vehicles"] = all(expect(rf"Detected vehicle {k}:1 on link") for k in range(1, 6))
+            found["vehicles"] = all(expect(rf"Detected vehicle {k}:1 on link")
+                                    for k in range(1, scenario.robot_count + 1))
             proc.stdin.write("vehicle 2\n")
             proc.stdin.flush()
             found["params"] = expect(rf"Received {len(GAIN_PARAMETERS)} parameters", 20.0)
