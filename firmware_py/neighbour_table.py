@@ -31,13 +31,17 @@ The rules (README, "Scale"):
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 from protocols.neighbour import Cell, NeighbourState, cell_of, cells_around
 
 WATCH_RADIUS_CELLS = 2  # watched: the 5x5 cells around the firmware's own
 NEAR_RADIUS_CELLS = 1  # waited for: the 3x3 cells (everything within L_max)
 HISTORY = 4  # states kept per robot (lockstep picks the one of the required exchange)
+
+Usable = Callable[[int, int, int], bool]
+"""``usable(sender, stamp_ns, required_ns)``: whether a faulted receive path may use that state
+(``hil.faults.NeighbourFaults.usable``)."""
 
 
 class NeighbourTable:
@@ -49,10 +53,17 @@ class NeighbourTable:
         Every other robot of the fleet.
     cell_size_m : float
         Side of the grid cells [m] (``L_max``).
+    history : int
+        States kept per robot (more where injected faults make a pick reach further back).
+    usable : callable, optional
+        Injected faults: which states a pick may use (see ``Usable``); None: every state.
     """
 
-    def __init__(self, peers: Iterable[int], cell_size_m: float) -> None:
+    def __init__(self, peers: Iterable[int], cell_size_m: float, history: int = HISTORY,
+                 usable: Usable | None = None) -> None:
         self.peers = frozenset(peers)
+        self.history = max(HISTORY, int(history))
+        self.usable = usable
         self.cell_size_m = float(cell_size_m)
         self.partners: frozenset[int] = frozenset()
         self.own_cell: Cell | None = None
@@ -89,7 +100,7 @@ class NeighbourTable:
                 continue
             history = self._history.get(j)
             if history is None:
-                history = self._history[j] = deque(maxlen=HISTORY)
+                history = self._history[j] = deque(maxlen=self.history)
             history.append(s)
 
     def _store_late(self, s: NeighbourState) -> None:
@@ -100,7 +111,7 @@ class NeighbourTable:
             return  # forgotten robot (a late state must not bring it back), or a repeat
         ordered = sorted([*history, s], key=lambda h: h.stamp_ns)
         history.clear()
-        history.extend(ordered[-HISTORY:])
+        history.extend(ordered[-self.history:])
 
     def watch(self, own_cell: Cell, partners: Iterable[int]) -> list[Cell]:
         """This firmware is in ``own_cell`` now: the cells to watch; robots outside them are forgotten."""
@@ -134,8 +145,10 @@ class NeighbourTable:
         """
         if required_stamp_ns != self._picked_for:
             table = {}
+            usable = self.usable
             for j, h in self._history.items():
-                eligible = [s for s in h if s.stamp_ns <= required_stamp_ns]
+                eligible = [s for s in h if s.stamp_ns <= required_stamp_ns
+                            and (usable is None or usable(j, s.stamp_ns, required_stamp_ns))]
                 if eligible:
                     table[j] = eligible[-1]
             self._picked_for, self._picked = required_stamp_ns, table
@@ -145,6 +158,14 @@ class NeighbourTable:
         """Whether the pick for ``required_stamp_ns`` is already made (no need to wait or poll)."""
         return required_stamp_ns == self._picked_for
 
-    def latest(self) -> dict[int, NeighbourState]:
-        """Real time: each held robot's newest state."""
-        return {j: h[-1] for j, h in self._history.items() if h}
+    def latest(self, now_ns: int = 0) -> dict[int, NeighbourState]:
+        """Real time: each held robot's newest state (with injected faults: the newest usable at ``now_ns``)."""
+        usable = self.usable
+        if usable is None:
+            return {j: h[-1] for j, h in self._history.items() if h}
+        table = {}
+        for j, h in self._history.items():
+            eligible = [s for s in h if usable(j, s.stamp_ns, now_ns)]
+            if eligible:
+                table[j] = eligible[-1]
+        return table

@@ -36,6 +36,7 @@ from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_
 from firmware_py.neighbour_table import NeighbourTable
 from hil.canbus import open_bus, quiet_socketcand_client_logs
 from hil.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns
+from hil.faults import NeighbourFaults
 from hil.fleet import firmware_config
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.scenario import GAIN_KEYS, load_scenario
@@ -67,7 +68,13 @@ class FirmwareProcess:
         self.link = NeighbourLink(self.session, self.robot, reliable=args.mode == "lockstep",
                                   cell_size_m=self.scenario.bounds.l_max_m)
         self.presence = PresenceWatcher(self.session)
-        self.neighbours = NeighbourTable(self.config.peer_ids, self.scenario.bounds.l_max_m)
+        # Injected neighbour faults (hil.faults) filter what a pick may use; the link still carries every state.
+        self.neighbour_faults = NeighbourFaults.for_robot(self.scenario, self.robot)
+        self.neighbours = NeighbourTable(
+            self.config.peer_ids, self.scenario.bounds.l_max_m,
+            history=NeighbourFaults.history_needed(self.scenario) if self.neighbour_faults else 0,
+            usable=self.neighbour_faults.usable if self.neighbour_faults else None)
+        self.stale_neighbour_ticks = 0  # ticks with a partner's state lost (stale or never received)
         self.compute = LatencyStats()
         self.neighbour_wait = LatencyStats()  # lockstep: waiting for and picking the neighbour states
         self.can_send = LatencyStats()
@@ -140,7 +147,7 @@ class FirmwareProcess:
             return table.pick(required)
         give_up = time.monotonic() + NEIGHBOUR_WAIT_S
         while True:
-            table.store(self.link.poll())
+            table.store(self._received(self.link.poll()))
             self._note_departures()
             missing = table.missing(required)
             if not missing:
@@ -150,12 +157,19 @@ class FirmwareProcess:
                       file=sys.stderr, flush=True)
                 table.dead.update(missing)
                 break
-            table.store(self.link.wait(0.2))
+            table.store(self._received(self.link.wait(0.2)))
         return table.pick(required)
 
-    def _latest_states(self) -> dict[int, NeighbourState]:
-        self.neighbours.store(self.link.poll())
-        return self.neighbours.latest()
+    def _received(self, states: list[NeighbourState]) -> list[NeighbourState]:
+        """Count, with injected neighbour faults, what this robot's receive path will hide or delay."""
+        if self.neighbour_faults is not None:
+            for s in states:
+                self.neighbour_faults.count(s.robot_id, s.stamp_ns)
+        return states
+
+    def _latest_states(self, tick: int) -> dict[int, NeighbourState]:
+        self.neighbours.store(self._received(self.link.poll()))
+        return self.neighbours.latest(tick * self.config.period_ns)
 
     def _take_frames(self, timeout_s: float) -> Sync | None:
         """Lockstep: read frames until a SYNC arrives (returned) or the bus is quiet for ``timeout_s``."""
@@ -209,6 +223,7 @@ class FirmwareProcess:
             t1 = monotonic_ns()
             out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours)
             t2 = monotonic_ns()
+            self.stale_neighbour_ticks += bool(self.core.lost_neighbours)
             self._send(out.right_v, out.left_v)
             self.neighbour_wait.add(t1 - t0)
             self.compute.add(t2 - t1)
@@ -249,12 +264,13 @@ class FirmwareProcess:
                 continue
             sample_dt = None if last_sample is None else ((sample_tick - last_sample) & 0xFFFF_FFFF) * period * 1e-9
             last_sample = sample_tick
-            neighbours = self._latest_states()
+            neighbours = self._latest_states(tick)
             start = monotonic_ns()
             out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours,
                                  dt_s=(tick - last_tick) * period * 1e-9 if last_tick >= 0 else None,
                                  feedback_dt_s=sample_dt)
             self.compute.add(monotonic_ns() - start)
+            self.stale_neighbour_ticks += bool(self.core.lost_neighbours)
             self._send(out.right_v, out.left_v)
             if tick // every != last_tick // every or last_tick < 0:
                 self._publish(self.core.published_state())
@@ -283,6 +299,9 @@ class FirmwareProcess:
             "non_finite_outputs": self.core.non_finite_outputs,
             "output_digest": self.core.output_digest,
             "neighbours_given_up": sorted(self.neighbours.dead),
+            "stale_neighbour_ticks": self.stale_neighbour_ticks,
+            "neighbour_faults": (None if self.neighbour_faults is None
+                                 else dataclasses.asdict(self.neighbour_faults.stats)),
             "mavlink_us": self.mavlink_time.summary(),
             "mavlink": None if self.ground is None else {
                 "system_id": self.robot + 1, "stats": dataclasses.asdict(self.ground.vehicle.stats),

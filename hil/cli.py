@@ -93,8 +93,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.mode == "inprocess":
         if kill is not None or args.can != "auto":
             raise UsageError("--kill-robot and --can need a rig mode (--mode lockstep or realtime)")
+        from hil.inprocess import check_inprocess, run_inprocess
+
+        check_inprocess(scenario)  # before anything is written
         _prepare_out(out, args.force)
-        from hil.inprocess import run_inprocess
 
         record, failure, written = run_inprocess(scenario, progress=not args.quiet), None, False
         interrupted = 0

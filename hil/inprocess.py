@@ -10,17 +10,20 @@ lockstep rig.
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from firmware_py.can_frames import FirmwareFrames
-from firmware_py.firmware import FirmwareCore
+from firmware_py.firmware import FirmwareCore, WheelFeedbackSample
+from hil.faults import CanFaults, NeighbourFaults
 from hil.fleet import build_plant, driver_config, firmware_config
 from hil.progress import Progress
-from hil.scenario import Scenario
+from hil.scenario import RIG_ONLY_FAULTS, Scenario, ScenarioError
 from plant.driver import DriverPair
 from plant.simulator import truth_columns
 from protocols.can_codec import RobotCanCodec
@@ -38,10 +41,68 @@ class RunRecord:
     wall_s: float
     timing: dict[str, Any] = field(default_factory=dict)
     firmware_stats: list[dict[str, Any]] = field(default_factory=list)
+    faults: dict[str, Any] = field(default_factory=dict)  # what was injected and detected (hil.fault_report)
+
+
+class _FaultedExchange:
+    """The neighbour exchange with injected faults: each receiver picks, as a lockstep firmware
+    does (``NeighbourTable.pick``), the latest state it may use of each sender's recent ones."""
+
+    def __init__(self, scenario: Scenario, published: dict[int, NeighbourState]) -> None:
+        self.n = scenario.robot_count
+        self.period_ns, self.every = scenario.period_ns, scenario.exchange_every
+        depth = NeighbourFaults.history_needed(scenario)
+        self.history = {k: deque([s], maxlen=depth) for k, s in published.items()}
+        self.faults = [NeighbourFaults(scenario, k) for k in range(self.n)]
+        self._picked: list[tuple[int, dict[int, NeighbourState]] | None] = [None] * self.n
+
+    def publish(self, states: dict[int, NeighbourState]) -> None:
+        for j, state in states.items():
+            self.history[j].append(state)
+            for k in range(self.n):
+                if k != j:
+                    self.faults[k].count(j, state.stamp_ns)
+
+    def states_for(self, receiver: int, tick: int) -> dict[int, NeighbourState]:
+        required = -self.period_ns if tick == 0 else ((tick - 1) // self.every) * self.every * self.period_ns
+        picked = self._picked[receiver]
+        if picked is not None and picked[0] == required:
+            return picked[1]
+        usable = self.faults[receiver].usable
+        table = {}
+        for j, history in self.history.items():
+            if j == receiver:
+                continue
+            eligible = [s for s in history if s.stamp_ns <= required and usable(j, s.stamp_ns, required)]
+            if eligible:
+                table[j] = eligible[-1]
+        self._picked[receiver] = (required, table)
+        return table
+
+
+def check_inprocess(scenario: Scenario) -> None:
+    """Refuse a scenario that injects a fault only the rig's processes can have (``crash``).
+
+    Raises
+    ------
+    ScenarioError
+        Naming the fault's key.
+    """
+    rig_only = [f for f in scenario.faults if f.kind in RIG_ONLY_FAULTS]
+    if rig_only:
+        raise ScenarioError(f"scenario key 'faults[{rig_only[0].index}].kind' = \"{rig_only[0].kind}\" needs "
+                            "the rig's processes (--mode lockstep or realtime), not --mode inprocess")
 
 
 def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
-    """Run ``scenario`` to its end in this process."""
+    """Run ``scenario`` to its end in this process.
+
+    Raises
+    ------
+    ScenarioError
+        If the scenario injects a fault that needs the rig's processes (``check_inprocess``).
+    """
+    check_inprocess(scenario)
     codec = RobotCanCodec.load_file()
     plant = build_plant(scenario)
     n = scenario.robot_count
@@ -49,6 +110,10 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
     frames = [FirmwareFrames(codec) for _ in range(n)]
     cores = [FirmwareCore(firmware_config(scenario, k)) for k in range(n)]
     published: dict[int, NeighbourState] = {k: core.initial_state() for k, core in enumerate(cores)}
+    can_faults = CanFaults.for_scenario(scenario)
+    exchange = _FaultedExchange(scenario, published) if NeighbourFaults.for_robot(scenario, 0) else None
+    no_feedback = WheelFeedbackSample(0, 0, 0.0, 0.0)  # what a rig firmware uses before any feedback
+    stale_ticks = [0] * n
     ticks, period_ns, every = scenario.ticks, scenario.period_ns, scenario.exchange_every
     truth = np.empty((ticks, 1 + 9 * n))
     applied = np.zeros((n, 2))
@@ -60,16 +125,31 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
         sample = plant.sense()
         counts, currents = sample.encoder_counts.tolist(), sample.currents_a.tolist()
         for k in range(n):
-            for arb_id, data in drivers[k].feedback_frames(counts[k], currents[k]):
-                frames[k].accept(arb_id, data)
-            feedback = frames[k].feedback()
-            assert feedback is not None  # both wheels were just delivered
-            out = cores[k].step(tick, t_s, feedback, published)
-            drivers[k].receive(*frames[k].voltage_frame(out.right_v, out.left_v), now_ns)
+            if can_faults is None and exchange is None:
+                for arb_id, data in drivers[k].feedback_frames(counts[k], currents[k]):
+                    frames[k].accept(arb_id, data)
+                feedback = frames[k].feedback()
+                assert feedback is not None  # both wheels were just delivered
+                out = cores[k].step(tick, t_s, feedback, published)
+                drivers[k].receive(*frames[k].voltage_frame(out.right_v, out.left_v), now_ns)
+            else:
+                sent = list(drivers[k].feedback_frames(counts[k], currents[k]))
+                for arb_id, data in (sent if can_faults is None else can_faults[k].to_firmware(tick, sent)):
+                    frames[k].accept(arb_id, data)
+                neighbours = published if exchange is None else exchange.states_for(k, tick)
+                out = cores[k].step(tick, t_s, frames[k].feedback() or no_feedback, neighbours)
+                if cores[k].lost_neighbours:
+                    stale_ticks[k] += 1
+                command = [frames[k].voltage_frame(out.right_v, out.left_v)]
+                for arb_id, data in (command if can_faults is None else can_faults[k].to_driver(tick, command)):
+                    drivers[k].receive(arb_id, data, now_ns)
             applied[k] = drivers[k].output(now_ns)
         if tick % every == 0:
             # Exchange tick: the states reach the others for the next ticks (lockstep's schedule).
-            published.update({k: core.published_state() for k, core in enumerate(cores)})
+            states = {k: core.published_state() for k, core in enumerate(cores)}
+            published.update(states)
+            if exchange is not None:
+                exchange.publish(states)
         plant.truth_row(applied, out=truth[tick])
         plant.step(applied)
         if tick % 500 == 0:
@@ -77,8 +157,20 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
     bar.update(scenario.duration_s)
     bar.close()
     wall = time.monotonic() - start
-    return RunRecord(scenario=scenario, mode="inprocess", truth=truth, columns=truth_columns(n),
-                     wall_s=wall,
-                     firmware_stats=[{"bad_frames": f.stats.bad_frames, "out_of_sequence": f.stats.out_of_sequence,
-                                      "output_digest": core.output_digest}
-                                     for f, core in zip(frames, cores, strict=True)])
+    record = RunRecord(scenario=scenario, mode="inprocess", truth=truth, columns=truth_columns(n),
+                       wall_s=wall,
+                       firmware_stats=[{"bad_frames": f.stats.bad_frames, "out_of_sequence": f.stats.out_of_sequence,
+                                        "output_digest": core.output_digest}
+                                       for f, core in zip(frames, cores, strict=True)])
+    if scenario.faults:
+        record.faults = {
+            "can": None if can_faults is None else [c.stats.as_dict() for c in can_faults],
+            "neighbour": None if exchange is None else [dataclasses.asdict(f.stats) for f in exchange.faults],
+            "firmware": [{"bad_frames": f.stats.bad_frames, "out_of_sequence_frames": f.stats.out_of_sequence,
+                          "stale_neighbour_ticks": stale_ticks[k], "neighbours_given_up": []}
+                         for k, f in enumerate(frames)],
+            "drivers": [{"rejected_commands": d.rejected_commands, "watchdog_trips": d.watchdog_trips}
+                        for d in drivers],
+            "restarts": [0] * n,
+        }
+    return record

@@ -265,7 +265,32 @@ _FOLLOWER = {
 
 _DEFAULT_GAINS = DscGains()
 _SECTIONS = ("[geometry]", "[robot]", "[uncertainty]", "[disturbance]", "[gains]", "[firmware]",
-             "[baseline]", "[leader_path]", "[leader]", "[mavlink]", "[[followers]]")
+             "[baseline]", "[leader_path]", "[leader]", "[mavlink]", "[[followers]]", "[[faults]]")
+
+FAULT_KINDS = ("can_loss", "can_corrupt", "can_delay", "neighbour_loss", "neighbour_delay", "partition",
+               "crash", "driver_overcurrent")
+"""What a ``[[faults]]`` entry may inject (README, "Faults in a scenario")."""
+RIG_ONLY_FAULTS = frozenset({"crash"})
+"""Fault kinds that need the rig's processes: an in-process run refuses them."""
+RESTART_POLICIES = ("never", "on-failure")
+_FAULT_COMMON = {
+    "kind": _Key("", choices=FAULT_KINDS),
+    "target": _Key("robot index (its bus for can_*); omitted: every robot", 0, 254, kind=int),
+    "start_s": _Key("s", 0.0, 3600.0),
+    "duration_s": _Key("s", 0.001, 3600.0),
+}
+_RATE = _Key("fraction of frames or states", 0.0, 1.0)
+_FAULT_KEYS: dict[str, tuple[dict[str, _Key], dict[str, Any]]] = {  # kind -> (its own keys, their defaults)
+    "can_loss": ({"rate": _RATE}, {}),
+    "can_corrupt": ({"rate": _RATE}, {}),
+    "can_delay": ({"delay_s": _Key("s", 0.0, 1.0), "jitter_s": _Key("s", 0.0, 1.0)}, {"jitter_s": 0.0}),
+    "neighbour_loss": ({"rate": _RATE}, {}),
+    "neighbour_delay": ({"delay_s": _Key("s", 0.0, 5.0)}, {}),
+    "partition": ({}, {}),
+    "crash": ({"restart": _Key("", choices=RESTART_POLICIES)}, {"restart": "on-failure"}),
+    "driver_overcurrent": ({}, {}),
+}
+_FAULT_NEEDS_TARGET = frozenset({"partition", "crash", "driver_overcurrent"})
 
 
 def check_seed(seed: object, what: str = "scenario key 'seed'") -> int:
@@ -300,6 +325,77 @@ class FollowerSpec:
 
 
 @dataclass(frozen=True)
+class FaultSpec:
+    """One ``[[faults]]`` entry: what is injected, where, from ``start_s`` for ``duration_s``.
+
+    ``target`` is a robot index (for ``can_*`` its bus; for the neighbour
+    faults the robot whose receive path loses or delays states), ``None``
+    for every robot. ``rate`` is the fraction of frames or states hit
+    (``can_loss``, ``can_corrupt``, ``neighbour_loss``); ``delay_s`` and
+    ``jitter_s`` the delay [s] (``can_delay``: plus a uniform jitter in
+    ``[0, jitter_s]``; ``neighbour_delay``); ``restart`` the supervision
+    policy of a ``crash`` (``"on-failure"``: the launcher restarts the
+    firmware after ``duration_s``).
+    """
+
+    index: int
+    kind: str
+    target: int | None
+    start_s: float
+    duration_s: float
+    rate: float = 0.0
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    restart: str = "never"
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.duration_s
+
+    def hits(self, robot: int) -> bool:
+        """Whether this fault targets ``robot`` (or its bus)."""
+        return self.target is None or self.target == robot
+
+    def ticks(self, control_rate_hz: float) -> tuple[int, int]:
+        """``[first, end)`` control ticks of the fault (``round(t * rate)``)."""
+        return round(self.start_s * control_rate_hz), round(self.end_s * control_rate_hz)
+
+    def describe(self) -> str:
+        """One line: ``"can_loss 5 % on every bus, 10-20 s"``."""
+        where = {"can": "bus", "neighbour": "robot"}.get(self.kind.split("_")[0], "robot")
+        place = f"on every {where}" if self.target is None else f"on {where} {self.target}"
+        what = {"can_loss": f" {self.rate:.3g}", "can_corrupt": f" {self.rate:.3g}",
+                "neighbour_loss": f" {self.rate:.3g}",
+                "can_delay": f" {self.delay_s * 1e3:g} ms + up to {self.jitter_s * 1e3:g} ms",
+                "neighbour_delay": f" {self.delay_s * 1e3:g} ms",
+                "crash": f", restart {self.restart}"}.get(self.kind, "")
+        return f"{self.kind}{what} {place}, {self.start_s:g}-{self.end_s:g} s"
+
+
+def _fault_table(raw: Any, index: int) -> FaultSpec:
+    """One ``[[faults]]`` entry validated against the keys of its ``kind``."""
+    section = f"faults[{index}]"
+    if not isinstance(raw, dict):
+        raise ScenarioError(f"scenario key '{section}' must be a table")
+    kind = _check(f"{section}.kind", raw.get("kind"), _FAULT_COMMON["kind"])
+    keys, defaults = _FAULT_KEYS[kind]
+    values = _table(raw, section, {**_FAULT_COMMON, **keys}, {"target": None, **defaults})
+    if kind in _FAULT_NEEDS_TARGET and values["target"] is None:
+        raise ScenarioError(f"scenario key '{section}.target' (robot index) is required for kind = \"{kind}\"")
+    return FaultSpec(index=index, **values)
+
+
+def _fault_raw(f: FaultSpec) -> dict[str, Any]:
+    """A ``[[faults]]`` entry as written back (only its kind's keys)."""
+    raw: dict[str, Any] = {"kind": f.kind}
+    if f.target is not None:
+        raw["target"] = f.target
+    raw.update(start_s=f.start_s, duration_s=f.duration_s)
+    raw.update({name: getattr(f, name) for name in _FAULT_KEYS[f.kind][0]})
+    return raw
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A fully resolved, validated scenario. See ``hil/scenarios/default.toml``."""
 
@@ -328,6 +424,11 @@ class Scenario:
     mavlink: MavlinkSettings = MavlinkSettings(**{k: v for k, v in _MAVLINK_DEFAULTS.items()
                                                   if k != "signing_key_hex"}, signing_key=None)
     gains_given: frozenset[str] = field(default=frozenset(), compare=False)  # the [gains] keys the file set
+    faults: tuple[FaultSpec, ...] = ()
+
+    def faults_of(self, *kinds: str) -> tuple[FaultSpec, ...]:
+        """The ``[[faults]]`` entries of these kinds, in file order."""
+        return tuple(f for f in self.faults if f.kind in kinds)
 
     def gain_origins(self) -> dict[str, str]:
         """Where each gain came from: the scenario's ``[gains]``, or derived from the nominal robot."""
@@ -446,6 +547,7 @@ def _as_raw(s: Scenario) -> dict[str, Any]:
                     **({"signing_key_hex": s.mavlink.signing_key.hex()} if s.mavlink.signing_key else {})},
         "followers": [{"parent": f.parent, "slot_m": list(f.slot_m), "initial_pose": list(f.initial_pose)}
                       for f in s.followers],
+        **({"faults": [_fault_raw(f) for f in s.faults]} if s.faults else {}),
     }
 
 
@@ -551,6 +653,10 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
         FollowerSpec(index=i, **_table(f, f"followers[{i - 1}]", _FOLLOWER, {}))
         for i, f in enumerate(followers_raw, start=1)
     )
+    faults_raw = raw.get("faults", [])
+    if not isinstance(faults_raw, list):
+        raise ScenarioError("scenario key 'faults' must be a list of [[faults]] tables")
+    faults = tuple(_fault_table(f, i) for i, f in enumerate(faults_raw))
     if not geo["L_min_m"] < geo["L_p_m"] < geo["L_max_m"]:
         raise ScenarioError("scenario keys must satisfy geometry.L_min_m < geometry.L_p_m < "
                             f"geometry.L_max_m [m]; got L_min_m = {geo['L_min_m']}, L_p_m = "
@@ -593,7 +699,7 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
         gains=dgains, speed_filter_s=fw["speed_filter_s"],
         neighbour_timeout_s=fw["neighbour_timeout_s"], baseline=base, path=path,
         leader_pose=tuple(leader_pose), followers=followers,
-        mavlink=MavlinkSettings(**mav, signing_key=signing_key), gains_given=frozenset(given),
+        mavlink=MavlinkSettings(**mav, signing_key=signing_key), gains_given=frozenset(given), faults=faults,
     )
     _check_consistency(scenario)
     return scenario
@@ -609,6 +715,10 @@ def _check_consistency(s: Scenario) -> None:
         raise ScenarioError("scenario key 'control_rate_hz' must give a whole number of ns per tick")
     if s.robot_count > 255:
         raise ScenarioError("at most 254 followers")
+    for fault in s.faults:
+        if fault.target is not None and fault.target >= s.robot_count:
+            raise ScenarioError(f"scenario key 'faults[{fault.index}].target' = {fault.target} names no robot "
+                                f"(range [0, {s.robot_count - 1}])")
     for f in s.followers:
         # Parents must form a tree rooted at the leader.
         seen, node = {f.index}, f.parent

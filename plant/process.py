@@ -26,6 +26,7 @@ import numpy as np
 from firmware_py.neighbour_link import wait_ready
 from hil.canbus import open_bus, quiet_socketcand_client_logs, send_batch
 from hil.clock import monotonic_ns, sleep_until_ns
+from hil.faults import CanFaults
 from hil.fleet import build_plant, driver_config
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.rundir import write_truth_csv
@@ -52,6 +53,7 @@ class PlantRig:
         self.drivers = [DriverPair(codec, driver_config(scenario)) for _ in range(n)]
         quiet_socketcand_client_logs()
         self.buses = [open_bus(args.bus_config(k)) for k in range(n)]
+        self.can_faults = CanFaults.for_scenario(scenario)  # None: no CAN fault in the scenario
         self.cmd_id = codec.ids.motor_voltage_cmd
         self.period_ns = scenario.period_ns
         self.status_every = max(1, round(STATUS_PERIOD_S / (self.period_ns * 1e-9)))
@@ -78,11 +80,15 @@ class PlantRig:
         counts, currents = sample.encoder_counts.tolist(), sample.currents_a.tolist()
         sync = _msg(*self.codec.encode(Sync(wrap_uint32(tick), wrap_uint32(now_ns // 1000))))
         status_tick = tick % self.status_every == 0
+        faults = self.can_faults
         for k, bus in enumerate(self.buses):
             driver = self.drivers[k]
-            batch = [_msg(arb, data) for arb, data in driver.feedback_frames(counts[k], currents[k])]
+            frames = list(driver.feedback_frames(counts[k], currents[k]))
             if status_tick:
-                batch.extend(_msg(arb, data) for arb, data in driver.status_frames(now_ns))
+                frames.extend(driver.status_frames(now_ns))
+            if faults is not None:
+                frames = faults[k].to_firmware(tick, frames)  # SYNC is exempt (hil.faults)
+            batch = [_msg(arb, data) for arb, data in frames]
             batch.append(sync)
             send_batch(bus, batch)
             self.sent_ns[k] = monotonic_ns()
@@ -93,7 +99,13 @@ class PlantRig:
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
         for k, bus in enumerate(self.buses):
-            if _await_command(bus, self.drivers[k], self.cmd_id, now_ns, timeout_s if self.alive[k] else 0.0):
+            command = _await_command(bus, self.cmd_id, timeout_s if self.alive[k] else 0.0)
+            if self.can_faults is not None:
+                for frame in self.can_faults[k].to_driver(tick, [] if command is None else [command]):
+                    self.drivers[k].receive(*frame, now_ns)
+            elif command is not None:
+                self.drivers[k].receive(*command, now_ns)  # a refused one is counted there
+            if command is not None:
                 self.latency[k].add(monotonic_ns() - self.sent_ns[k])
                 continue
             self.missing[k] += 1
@@ -107,7 +119,11 @@ class PlantRig:
         """Real time: take whatever commands arrived since the last tick."""
         now_ns = tick * self.period_ns
         for k, bus in enumerate(self.buses):
-            if not _drain_commands(bus, self.drivers[k], self.cmd_id, now_ns):
+            commands = _drain_commands(bus, self.cmd_id)
+            if self.can_faults is not None:
+                commands = self.can_faults[k].to_driver(tick, commands)
+            valid = [self.drivers[k].receive(*frame, now_ns) for frame in commands]
+            if not any(valid):
                 self.missing[k] += 1
 
     def integrate(self, tick: int) -> None:
@@ -133,6 +149,7 @@ class PlantRig:
             "sync_to_command_us": [s.summary() for s in self.latency],
             "physics_us": self.physics.summary(), "can_send_us": self.can_send.summary(),
             "command_wait_us": self.command_wait.summary(),
+            "can_faults": None if self.can_faults is None else [f.stats.as_dict() for f in self.can_faults],
         }, indent=2) + "\n")
 
     def close(self) -> None:
@@ -208,25 +225,24 @@ def _msg(arbitration_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 
 
-def _await_command(bus: can.BusABC, drivers: DriverPair, cmd_id: int, now_ns: int, timeout_s: float) -> bool:
-    """Lockstep: read until this robot's voltage command of the tick arrives, or time out."""
+def _await_command(bus: can.BusABC, cmd_id: int, timeout_s: float) -> tuple[int, bytes] | None:
+    """Lockstep: read until this robot's voltage command of the tick arrives (returned), or time out."""
     deadline = time.monotonic() + timeout_s
     while True:
         msg = bus.recv(timeout=max(deadline - time.monotonic(), 0.0))
         if msg is None:
-            return False
+            return None
         if msg.arbitration_id == cmd_id:
-            drivers.receive(msg.arbitration_id, bytes(msg.data), now_ns)  # a refused one is counted there
-            return True
+            return msg.arbitration_id, bytes(msg.data)
 
 
-def _drain_commands(bus: can.BusABC, drivers: DriverPair, cmd_id: int, now_ns: int) -> bool:
-    """Real time: take every command that arrived since the last tick; the last valid one counts."""
-    got = False
+def _drain_commands(bus: can.BusABC, cmd_id: int) -> list[tuple[int, bytes]]:
+    """Real time: every command that arrived since the last tick, in order (the drivers take the last valid one)."""
+    commands = []
     while (msg := bus.recv(timeout=0.0)) is not None:
         if msg.arbitration_id == cmd_id:
-            got = drivers.receive(msg.arbitration_id, bytes(msg.data), now_ns) or got
-    return got
+            commands.append((msg.arbitration_id, bytes(msg.data)))
+    return commands
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,6 +26,7 @@ PURE = [
     ROOT / "protocols" / "neighbour.py",
     ROOT / "hil" / "metrics.py",
     ROOT / "hil" / "busload.py",
+    ROOT / "hil" / "faults.py",
 ]
 
 

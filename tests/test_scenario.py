@@ -118,7 +118,7 @@ def test_start_separation_is_measured_on_offset_points() -> None:
      r"^unknown scenario key 'sped' \(known keys: bearing_frame, .*\); did you mean 'seed'\?$"),
     (lambda t: t.replace("[geometry]", "[geometyr]"),
      r"^unknown scenario key 'geometyr' \(known keys: .*; known sections: \[geometry\], \[robot\], .*"
-     r"\[\[followers\]\]\); did you mean 'geometry'\?$"),
+     r"\[\[followers\]\], \[\[faults\]\]\); did you mean 'geometry'\?$"),
     (lambda t: t.replace("steps = 2", "steps = 1.5"),
      r"^scenario key 'disturbance.steps' must be an integer in range \[0, 100\]; got 1.5$"),
     (lambda t: t.replace("centre_m = [0.0, 0.0]", "centre_m = [0.0, \"x\"]"),

@@ -1,0 +1,205 @@
+"""Faults of a scenario (``[[faults]]``): schema, pure decisions, determinism, rig = in-process."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hil.faults import TO_DRIVER, TO_FIRMWARE, CanFaults, NeighbourFaults
+from hil.inprocess import run_inprocess
+from hil.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
+from protocols.can_codec import CanCodecError, RobotCanCodec, VoltageCommand, Wheel, WheelFeedback
+
+CODEC = RobotCanCodec.load_file()
+
+FAULTS = """
+[[faults]]
+kind = "can_loss"
+start_s = 0.2
+duration_s = 0.8
+rate = 0.05
+
+[[faults]]
+kind = "can_corrupt"
+target = 1
+start_s = 0.2
+duration_s = 0.8
+rate = 0.05
+
+[[faults]]
+kind = "can_delay"
+target = 2
+start_s = 0.2
+duration_s = 0.8
+delay_s = 0.002
+jitter_s = 0.004
+
+[[faults]]
+kind = "neighbour_delay"
+start_s = 0.2
+duration_s = 0.8
+delay_s = 0.02
+
+[[faults]]
+kind = "neighbour_loss"
+target = 3
+start_s = 0.2
+duration_s = 0.8
+rate = 0.2
+
+[[faults]]
+kind = "partition"
+target = 4
+start_s = 0.3
+duration_s = 0.6
+"""
+
+
+def _default_text() -> str:
+    from importlib import resources
+
+    return resources.files("hil").joinpath("scenarios/default.toml").read_text(encoding="utf-8")
+
+
+def _faulted(extra: str = FAULTS, duration_s: float = 1.2) -> Scenario:
+    return parse_scenario(_default_text() + extra).with_overrides(duration_s=duration_s)
+
+
+# ----- schema -----
+
+def test_faults_parse_and_are_written_back() -> None:
+    s = _faulted()
+    assert [f.kind for f in s.faults] == ["can_loss", "can_corrupt", "can_delay", "neighbour_delay",
+                                          "neighbour_loss", "partition"]
+    assert s.faults[0].target is None and s.faults[1].target == 1 and s.faults[2].jitter_s == 0.004
+    assert parse_scenario(s.to_toml()) == s  # a run directory's scenario.toml reproduces the run
+    assert "faults" not in load_scenario().to_toml()  # a fault-free scenario writes no [[faults]]
+    assert s.faults[5].describe() == "partition on robot 4, 0.3-0.9 s"
+
+
+@pytest.mark.parametrize(("entry", "message"), [
+    ('kind = "can_loss"\nstart_s = 1.0\nduration_s = 1.0\nrate = 1.5',
+     r"'faults\[0\].rate' = 1.5 is out of range \[0.0, 1.0\] fraction of frames or states"),
+    ('kind = "can_loss"\nstart_s = 1.0\nduration_s = 1.0', r"missing scenario key 'faults\[0\].rate'"),
+    ('kind = "can_loss"\nstart_s = 1.0\nduration_s = 1.0\nrate = 0.1\ndelay_s = 0.1',
+     r"unknown scenario key 'faults\[0\].delay_s'"),
+    ('kind = "partition"\nstart_s = 1.0\nduration_s = 1.0', r"'faults\[0\].target' \(robot index\) is required"),
+    ('kind = "partition"\ntarget = 7\nstart_s = 1.0\nduration_s = 1.0', r"'faults\[0\].target' = 7 names no robot"),
+    ('kind = "meteor"\nstart_s = 1.0\nduration_s = 1.0', r"'faults\[0\].kind' must be one of can_loss"),
+    ('kind = "can_delay"\nstart_s = -1.0\nduration_s = 1.0\ndelay_s = 0.01',
+     r"'faults\[0\].start_s' = -1.0 is out of range \[0.0, 3600.0\] s"),
+    ('kind = "crash"\ntarget = 2\nstart_s = 1.0\nduration_s = 1.0\nrestart = "always"',
+     r"'faults\[0\].restart' must be one of never, on-failure"),
+])
+def test_bad_faults_are_refused_naming_key_unit_and_range(entry: str, message: str) -> None:
+    with pytest.raises(ScenarioError, match=message):
+        parse_scenario(_default_text() + "\n[[faults]]\n" + entry + "\n")
+
+
+def test_inprocess_refuses_a_crash() -> None:
+    s = _faulted('\n[[faults]]\nkind = "crash"\ntarget = 2\nstart_s = 0.5\nduration_s = 1.0\n')
+    with pytest.raises(ScenarioError, match=r"'faults\[0\].kind' = \"crash\" needs the rig"):
+        run_inprocess(s, progress=False)
+
+
+# ----- pure decisions -----
+
+def _feedback(tick: int) -> list[tuple[int, bytes]]:
+    return [CODEC.encode(WheelFeedback(wheel, tick, 0.5, tick % 256)) for wheel in (Wheel.RIGHT, Wheel.LEFT)]
+
+
+def test_can_loss_and_corruption_hit_their_rate_and_the_crc_refuses_every_corrupted_frame() -> None:
+    s = _faulted('\n[[faults]]\nkind = "can_loss"\ntarget = 0\nstart_s = 0.0\nduration_s = 100.0\nrate = 0.05\n'
+                 '\n[[faults]]\nkind = "can_corrupt"\ntarget = 0\nstart_s = 0.0\nduration_s = 100.0\nrate = 0.1\n')
+    bus, other = CanFaults(s, 0), CanFaults(s, 1)
+    sent = delivered = refused = 0
+    for tick in range(5000):
+        frames = _feedback(tick)
+        sent += len(frames)
+        out = bus.to_firmware(tick, frames)
+        assert other.to_firmware(tick, frames) == frames  # another bus: untouched
+        delivered += len(out)
+        for arb, data in out:
+            try:
+                CODEC.decode(arb, data)
+            except CanCodecError:
+                refused += 1
+    assert bus.stats.lost[TO_FIRMWARE] == sent - delivered
+    assert 0.04 < bus.stats.lost[TO_FIRMWARE] / sent < 0.06
+    assert refused == bus.stats.corrupted[TO_FIRMWARE] and 0.08 < refused / delivered < 0.12
+    again = CanFaults(s, 0)  # the same seed, the same decisions
+    assert [again.to_firmware(t, _feedback(t)) for t in range(100)] == \
+        [CanFaults(s, 0).to_firmware(t, _feedback(t)) for t in range(100)]
+
+
+def test_can_delay_holds_frames_whole_ticks_and_jitter_reorders_them() -> None:
+    s = _faulted('\n[[faults]]\nkind = "can_delay"\nstart_s = 0.0\nduration_s = 0.2\ndelay_s = 0.004\n'
+                 'jitter_s = 0.004\n')
+    bus = CanFaults(s, 3)
+    commands = [CODEC.encode(VoltageCommand(0.0, 0.0, t % 256, True)) for t in range(200)]
+    received = [frame for t in range(200) for frame in bus.to_driver(t, [commands[t]])]
+    assert bus.to_driver(100, []) == [] and bus.stats.delayed[TO_DRIVER] == 100  # ticks 0-99 (0.2 s) delayed
+    received += [frame for t in range(200, 210) for frame in bus.to_driver(t, [])]
+    assert sorted(received) == sorted(commands)  # nothing lost
+    assert received != commands  # 2-4 ticks of delay: some overtake their predecessors
+
+
+def test_neighbour_faults_decide_by_receiver_sender_and_stamp() -> None:
+    s = _faulted()
+    period = s.period_ns * s.exchange_every
+    partitioned, delayed_robot = NeighbourFaults(s, 4), NeighbourFaults(s, 0)
+    assert NeighbourFaults.for_robot(load_scenario(), 0) is None
+    stamp = 25 * period  # 0.5 s: inside the partition and the delay
+    assert not partitioned.usable(1, stamp, 10**12)  # robot 4 hears nobody
+    assert not delayed_robot.usable(4, stamp, 10**12)  # and nobody hears robot 4
+    assert delayed_robot.usable(1, stamp, stamp + period) and not delayed_robot.usable(1, stamp, stamp)  # 20 ms late
+    assert delayed_robot.usable(1, -s.period_ns, -s.period_ns)  # the start states are never faulted
+    assert delayed_robot.usable(4, 60 * period, 60 * period)  # after the faults: as sent
+    lossy = NeighbourFaults(s, 3)
+    lost = sum(not lossy.usable(j, k * period, 10**12) for j in (0, 1, 2) for k in range(11, 50))
+    assert 0.1 < lost / (3 * 39) < 0.3  # rate 0.2 from 0.2 s to 1.0 s
+
+
+# ----- closed loop -----
+
+def test_faults_are_deterministic_and_change_nothing_before_they_start() -> None:
+    s = _faulted(duration_s=0.8)
+    first, second = run_inprocess(s, progress=False), run_inprocess(s, progress=False)
+    assert np.array_equal(first.truth, second.truth)
+    assert first.faults == second.faults
+    clean = run_inprocess(s.with_overrides(faults=()), progress=False)
+    start = round(0.2 * s.control_rate_hz)
+    assert np.array_equal(first.truth[:start], clean.truth[:start])  # the ticks before the first fault
+    assert not np.array_equal(first.truth, clean.truth)
+    can = first.faults["can"]
+    assert can[1]["corrupted"]["to_firmware"] > 0 and first.faults["firmware"][1]["bad_frames"] > 0
+    assert first.faults["drivers"][1]["rejected_commands"] > 0  # corrupted commands: refused by the CRC
+    assert first.faults["neighbour"][4]["partitioned"] == 4 * 25  # 0.3-0.8 s: 25 exchanges from 4 robots
+    assert first.faults["firmware"][4]["stale_neighbour_ticks"] > 0  # its parent's state went stale
+
+
+def test_faults_that_never_fire_leave_the_truth_bit_for_bit() -> None:
+    s = load_scenario().with_overrides(duration_s=0.5)
+    idle = parse_scenario(_default_text() + FAULTS.replace("start_s = 0.", "start_s = 10.")
+                          .replace("start_s = 0.3", "start_s = 10.3")).with_overrides(duration_s=0.5)
+    assert all(f.start_s >= 10.0 for f in idle.faults)
+    assert np.array_equal(run_inprocess(idle, progress=False).truth, run_inprocess(s, progress=False).truth)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_lockstep_rig_with_faults_matches_inprocess_bit_for_bit(tmp_path) -> None:  # noqa: ANN001
+    from hil.launcher import run_rig
+
+    s = _faulted(duration_s=1.0)
+    outcome = run_rig(s, "lockstep", tmp_path, progress=False)
+    assert outcome.failure is None, outcome.failure
+    assert outcome.record is not None
+    reference = run_inprocess(s, progress=False)
+    assert np.array_equal(outcome.record.truth, reference.truth)  # faults in lockstep: deterministic
+    plant = json.loads((tmp_path / "timing" / "plant.json").read_text())
+    assert plant["can_faults"][2]["delayed"]["to_driver"] == reference.faults["can"][2]["delayed"]["to_driver"]
+    robot4 = json.loads((tmp_path / "timing" / "robot4.json").read_text())
+    assert robot4["neighbour_faults"]["partitioned"] > 0 and robot4["stale_neighbour_ticks"] > 0
