@@ -23,6 +23,7 @@ ZETA_DISTANCE_M = 0.02
 ZETA_BEARING_RAD = 0.02
 SATURATION_GRACE_S = 2.0  # voltage saturation is judged after this time
 SATURATION_LIMIT_FRACTION = 0.01
+FAULT_RECOVERY_S = 5.0  # with injected faults, (iii) is judged from this long after the last one ends
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,14 @@ def _not_evaluated(after_s: float, t: np.ndarray) -> str:
     return f"no tick at or after {after_s:g} s; the last is at {float(t[-1]):.3f} s"
 
 
+def formation_after_s(scenario: Scenario) -> float:
+    """Where the window of (iii) starts [s]: ``SETTLE_S``; with injected faults, not before
+    ``FAULT_RECOVERY_S`` after the last one ends ((i) and (ii) are judged throughout)."""
+    if not scenario.faults:
+        return SETTLE_S
+    return max(SETTLE_S, max(f.end_s for f in scenario.faults) + FAULT_RECOVERY_S)
+
+
 def evaluate(scenario: Scenario, truth: np.ndarray) -> dict[str, Any]:
     """Objectives, per-edge metrics and voltage figures of one run (JSON-ready but for inf).
 
@@ -109,8 +118,14 @@ def evaluate(scenario: Scenario, truth: np.ndarray) -> dict[str, Any]:
     hx, hy = view.points(scenario.offset_m)
     b = scenario.bounds
     kinds = pair_kinds(scenario, hx[0], hy[0])
-    settle = view.t >= SETTLE_S
+    after_s = formation_after_s(scenario)
+    settle = view.t >= after_s
     settled = bool(settle.any())
+    ticks = len(view.t)
+    # Per tick, over the pairs: the worst connectivity margin, the closest collision pair, the largest
+    # formation errors (what the fault windows are judged on).
+    margin_t, closest_t = np.full(ticks, math.inf), np.full(ticks, math.inf)
+    err_l_t, err_phi_t = np.zeros(ticks), np.zeros(ticks)
     heading = frame_heading(scenario, view.t)
     edges = []
     connected_margin = math.inf
@@ -121,9 +136,12 @@ def evaluate(scenario: Scenario, truth: np.ndarray) -> dict[str, Any]:
         edge: dict[str, Any] = {"i": i, "j": j, "kind": kind, "min_distance_m": float(dist.min()),
                                    "max_distance_m": float(dist.max())}
         if kind in ("formation", "connectivity"):
-            connected_margin = min(connected_margin, float(np.min(np.minimum(dist - b.l_min_m, b.l_max_m - dist))))
+            margin = np.minimum(dist - b.l_min_m, b.l_max_m - dist)
+            connected_margin = min(connected_margin, float(np.min(margin)))
+            np.minimum(margin_t, margin, out=margin_t)
         else:
             collision_min = min(collision_min, float(dist.min()))
+            np.minimum(closest_t, dist, out=closest_t)
         if kind == "formation":
             child, parent = (j, i) if scenario.followers[j - 1].parent == i else (i, j)
             target = scenario.target(child)
@@ -131,6 +149,8 @@ def evaluate(scenario: Scenario, truth: np.ndarray) -> dict[str, Any]:
             phi = np.arctan2(hy[:, parent] - hy[:, child], hx[:, parent] - hx[:, child])
             e_l = dist - target.l_d_m
             e_phi = _wrap(phi - target.bearing_rad - heading)
+            np.maximum(err_l_t, np.abs(e_l), out=err_l_t)
+            np.maximum(err_phi_t, np.abs(e_phi), out=err_phi_t)
             steady: dict[str, float | None] = dict.fromkeys(
                 ("steady_max_distance_error_m", "steady_max_bearing_error_rad", "steady_rms_distance_error_m"))
             if settled:
@@ -147,10 +167,10 @@ def evaluate(scenario: Scenario, truth: np.ndarray) -> dict[str, Any]:
         edges.append(edge)
     formation: dict[str, Any] = {
         "pass": worst_l <= ZETA_DISTANCE_M and worst_phi <= ZETA_BEARING_RAD, "evaluated": True, "reason": None,
-        "after_s": SETTLE_S, "window_ticks": int(settle.sum()), "max_distance_error_m": worst_l,
+        "after_s": after_s, "window_ticks": int(settle.sum()), "max_distance_error_m": worst_l,
         "max_bearing_error_rad": worst_phi, "zeta1_m": ZETA_DISTANCE_M, "zeta2_rad": ZETA_BEARING_RAD}
     if not settled:
-        formation.update({"pass": None, "evaluated": False, "reason": _not_evaluated(SETTLE_S, view.t),
+        formation.update({"pass": None, "evaluated": False, "reason": _not_evaluated(after_s, view.t),
                           "max_distance_error_m": None, "max_bearing_error_rad": None})
     voltage: dict[str, Any] = voltage_figures(scenario, view)
     if voltage["window_ticks"]:
@@ -172,8 +192,53 @@ def evaluate(scenario: Scenario, truth: np.ndarray) -> dict[str, Any]:
     if not math.isfinite(collision_min):
         objectives["ii_collision"]["min_distance_m"] = None
         objectives["ii_collision"]["pass"] = True  # no pair started out of range: nothing can collide
-    return {"objectives": objectives, "edges": edges, "all_pass": all_passed(objectives),
-            "stalls": stalls(scenario, view)}
+    result = {"objectives": objectives, "edges": edges, "all_pass": all_passed(objectives),
+              "stalls": stalls(scenario, view)}
+    if scenario.faults:
+        result["fault_windows"] = fault_windows(scenario, view.t, margin_t, closest_t, err_l_t, err_phi_t)
+    return result
+
+
+def _window(mask: np.ndarray, margin_t: np.ndarray, closest_t: np.ndarray, err_l_t: np.ndarray,
+            err_phi_t: np.ndarray, l_min_m: float) -> dict[str, Any] | None:
+    """The objectives' figures over the ticks of ``mask`` (None if it holds none)."""
+    if not mask.any():
+        return None
+    margin, closest = float(margin_t[mask].min()), float(closest_t[mask].min())
+    max_l, max_phi = float(err_l_t[mask].max()), float(err_phi_t[mask].max())
+    return {"ticks": int(mask.sum()), "worst_connectivity_margin_m": margin, "i_pass": margin > 0.0,
+            "min_collision_distance_m": closest, "ii_pass": closest > l_min_m,
+            "max_distance_error_m": max_l, "max_bearing_error_rad": max_phi,
+            "iii_within_bounds": max_l <= ZETA_DISTANCE_M and max_phi <= ZETA_BEARING_RAD}
+
+
+def fault_windows(scenario: Scenario, t: np.ndarray, margin_t: np.ndarray, closest_t: np.ndarray,
+                  err_l_t: np.ndarray, err_phi_t: np.ndarray) -> list[dict[str, Any]]:
+    """Per injected fault: the objectives during it and after it, and how long the formation took to
+    come back within (zeta1, zeta2) for good after it ended (``recovered_after_s``, None: never).
+
+    ``*_t``: per tick (t,) the worst connectivity margin [m], the closest collision pair [m] (inf:
+    none), the largest distance [m] and bearing [rad] errors over the formation edges.
+    """
+    l_min = scenario.bounds.l_min_m
+    outside = (err_l_t > ZETA_DISTANCE_M) | (err_phi_t > ZETA_BEARING_RAD)
+    windows = []
+    for f in scenario.faults:
+        during, after = (t >= f.start_s) & (t < f.end_s), t >= f.end_s
+        recovered: float | None = None
+        if after.any():
+            first = int(np.argmax(after))
+            bad = np.flatnonzero(outside[first:])
+            if not len(bad):
+                recovered = 0.0
+            elif first + int(bad[-1]) + 1 < len(t):
+                recovered = float(t[first + int(bad[-1]) + 1]) - f.end_s
+        windows.append({"fault": f.index, "kind": f.kind, "target": f.target, "start_s": f.start_s,
+                        "end_s": f.end_s, "description": f.describe(),
+                        "during": _window(during, margin_t, closest_t, err_l_t, err_phi_t, l_min),
+                        "after": _window(after, margin_t, closest_t, err_l_t, err_phi_t, l_min),
+                        "recovered_after_s": recovered})
+    return windows
 
 
 STALL_WINDOW_S = 5.0  # a formation error that has not shrunk by STALL_PROGRESS over this long ...

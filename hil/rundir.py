@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 import formation_sil_native
+from hil import fault_report
 from hil.inprocess import RunRecord
 from hil.metrics import evaluate
 from hil.scenario import Scenario, ScenarioError, load_scenario
@@ -181,6 +182,9 @@ def build_summary(record: RunRecord, ended: str = COMPLETED) -> dict[str, Any]:
         "timing": record.timing,
         "firmware": record.firmware_stats,
         "versions": package_versions(),
+        **({"faults": {"injected": fault_report.injected(s),
+                       "detected": fault_report.detected(s, record.faults, record.timing),
+                       "windows": result["fault_windows"]}} if s.faults else {}),
     })
     return summary
 
@@ -348,6 +352,13 @@ def reevaluate_run_directory(run: Path, plots: bool) -> dict[str, Any]:
         "stalls": result["stalls"],
     })
     summary.update(fresh)
+    if scenario.faults:  # what was detected stays as the run recorded it; the windows are judged again
+        recorded = summary.get("faults")
+        faults: dict[str, Any] = recorded if isinstance(recorded, dict) else {}
+        summary["faults"] = {**faults, "injected": fault_report.injected(scenario),
+                             "windows": _finite(result["fault_windows"])}
+    else:
+        summary.pop("faults", None)
     if plots:
         timing = summary.get("timing")
         summary["plots"] = _draw_plots(scenario, truth, timing if isinstance(timing, dict) else {}, run)
@@ -416,6 +427,8 @@ def report_text(summary: dict[str, Any]) -> str:
         lines += [f"- robot {st['robot']} from {st['from_s']:.1f} s to {st['to_s']:.1f} s, formation error "
                   f"{st['error_m']:.3f} m, held off by robot {', '.join(map(str, st['held_off_by']))}"
                   for st in stalled]
+    if summary.get("faults"):
+        lines += fault_report.report_lines(summary["faults"])
     lines += _timing_lines(summary.get("timing") or {})
     plots = summary.get("plots") or []
     lines += ["", f"Plots: {', '.join(plots)}." if plots else "Plots: none written.", ""]

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from hil.faults import TO_DRIVER, TO_FIRMWARE, CanFaults, NeighbourFaults
-from hil.inprocess import run_inprocess
+from hil.inprocess import RunRecord, run_inprocess
+from hil.metrics import FAULT_RECOVERY_S, SETTLE_S, formation_after_s
+from hil.rundir import build_summary, reevaluate_run_directory, report_text, write_run_directory
 from hil.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 from protocols.can_codec import CanCodecError, RobotCanCodec, VoltageCommand, Wheel, WheelFeedback
 
@@ -164,9 +166,14 @@ def test_neighbour_faults_decide_by_receiver_sender_and_stamp() -> None:
 
 # ----- closed loop -----
 
-def test_faults_are_deterministic_and_change_nothing_before_they_start() -> None:
-    s = _faulted(duration_s=0.8)
-    first, second = run_inprocess(s, progress=False), run_inprocess(s, progress=False)
+@pytest.fixture(scope="module")
+def faulted_run() -> RunRecord:
+    return run_inprocess(_faulted(duration_s=0.8), progress=False)
+
+
+def test_faults_are_deterministic_and_change_nothing_before_they_start(faulted_run: RunRecord) -> None:
+    s = faulted_run.scenario
+    first, second = faulted_run, run_inprocess(s, progress=False)
     assert np.array_equal(first.truth, second.truth)
     assert first.faults == second.faults
     clean = run_inprocess(s.with_overrides(faults=()), progress=False)
@@ -178,6 +185,31 @@ def test_faults_are_deterministic_and_change_nothing_before_they_start() -> None
     assert first.faults["drivers"][1]["rejected_commands"] > 0  # corrupted commands: refused by the CRC
     assert first.faults["neighbour"][4]["partitioned"] == 4 * 25  # 0.3-0.8 s: 25 exchanges from 4 robots
     assert first.faults["firmware"][4]["stale_neighbour_ticks"] > 0  # its parent's state went stale
+
+
+def test_summary_and_report_say_what_was_injected_and_detected(faulted_run: RunRecord, tmp_path) -> None:  # noqa: ANN001
+    s = faulted_run.scenario
+    assert formation_after_s(load_scenario()) == SETTLE_S
+    assert formation_after_s(s.with_overrides(duration_s=60.0)) == max(SETTLE_S, 1.0 + FAULT_RECOVERY_S)
+    summary = build_summary(faulted_run)
+    faults = summary["faults"]
+    assert [f["kind"] for f in faults["injected"]] == [f.kind for f in s.faults]
+    detected = faults["detected"]
+    assert detected["can_total"]["lost"]["to_firmware"] == sum(b["lost"]["to_firmware"]
+                                                               for b in faulted_run.faults["can"])
+    assert detected["frames_refused"]["firmware_bad_crc_or_length"][1] > 0
+    assert detected["frames_refused"]["drivers_refused_commands"][1] > 0
+    assert detected["stale_neighbour_ticks"][4] > 0 and detected["restarts"] == [0] * 5
+    partition = faults["windows"][5]  # during: 0.3-0.8 s
+    assert partition["kind"] == "partition" and partition["during"]["ticks"] == round(0.5 * s.control_rate_hz)
+    assert partition["during"]["i_pass"] and partition["during"]["ii_pass"]
+    assert partition["after"] is None and partition["recovered_after_s"] is None  # the run ends at 0.8 s
+    text = report_text(summary)
+    assert "## Faults" in text and "partition on robot 4, 0.3-0.9 s" in text
+    assert "frames refused by the firmware for CRC or length" in text
+    write_run_directory(faulted_run, tmp_path, plots=False)
+    again = reevaluate_run_directory(tmp_path, plots=False)  # formation-sil report: windows judged again
+    assert again["faults"]["detected"] == detected and again["faults"]["windows"] == faults["windows"]
 
 
 def test_faults_that_never_fire_leave_the_truth_bit_for_bit() -> None:
