@@ -38,6 +38,10 @@ class WheelOdometry:
     speed_filter_s : float
         Time constant of the first-order filter on count-difference speeds
         [s]; 0 uses the raw difference.
+    initial_counts : tuple of int, optional
+        ``(right, left)`` counts at ``initial_pose`` (a restart from a
+        checkpoint): the first update integrates from them. None: the first
+        update's counts are the reference.
     """
 
     def __init__(
@@ -46,6 +50,7 @@ class WheelOdometry:
         counts_per_wheel_rev: float,
         initial_pose: tuple[float, float, float],
         speed_filter_s: float,
+        initial_counts: tuple[int, int] | None = None,
     ) -> None:
         if not counts_per_wheel_rev > 0:
             raise ValueError("counts_per_wheel_rev must be positive")
@@ -57,7 +62,7 @@ class WheelOdometry:
         self._x, self._y, self._theta = (float(v) for v in initial_pose)
         self._v_right = 0.0
         self._v_left = 0.0
-        self._last_counts: tuple[int, int] | None = None
+        self._last_counts: tuple[int, int] | None = initial_counts
 
     def update(self, counts_right: int, counts_left: int, dt_s: float) -> OdometryEstimate:
         """Advance the estimate with the counts sampled ``dt_s`` after the last ones."""

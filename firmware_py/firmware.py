@@ -67,6 +67,7 @@ class FirmwareConfig:
     bearing_frame: str = "world"
     formation_heading_rad: float = 0.0
     neighbour_timeout_s: float = 0.5
+    initial_counts: tuple[int, int] | None = None  # encoder counts at initial_pose (a restart from a checkpoint)
 
     @property
     def period_s(self) -> float:
@@ -114,7 +115,7 @@ class FirmwareCore:
     def __init__(self, config: FirmwareConfig) -> None:
         self.config = config
         self._odometry = WheelOdometry(config.geometry, config.counts_per_wheel_rev,
-                                       config.initial_pose, config.speed_filter_s)
+                                       config.initial_pose, config.speed_filter_s, config.initial_counts)
         self._controller: Controller | None = None
         self._own = own_state(self._odometry.estimate, config.geometry)
         self._tick = 0
@@ -185,6 +186,13 @@ class FirmwareCore:
     def controller(self) -> Controller | None:
         return self._controller
 
+    def build_controller(self, start_states: Mapping[int, NeighbourState]) -> None:
+        """Build the law now from the fleet's start states, its own among them (a firmware restarted
+        mid-run: its pairs are classified from the distances at ``t = 0``, as on its first start)."""
+        own = start_states[self.config.robot_id]
+        others = {j: s for j, s in start_states.items() if j != self.config.robot_id}
+        self._controller = self._build_controller(others, PointState(own.hx_m, own.hy_m, 0.0, 0.0))
+
     @property
     def own(self) -> OwnState:
         """The robot's estimate at the last step, with ``G(theta)`` and its offset point."""
@@ -209,14 +217,16 @@ class FirmwareCore:
             return sample.heading_rad, 0.0
         return cfg.formation_heading_rad, 0.0
 
-    def _build_controller(self, neighbours: Mapping[int, NeighbourState]) -> Controller:
+    def _build_controller(self, neighbours: Mapping[int, NeighbourState],
+                          own_point: PointState | None = None) -> Controller:
         cfg = self.config
         if cfg.target is None:
             if cfg.controller is ControllerKind.DESAI_LPSI:
                 return PointTrackingLeader(cfg.geometry, cfg.motor, cfg.gains, cfg.pi_gains)
             return DscLeader(cfg.geometry, cfg.motor, _gains_for(cfg))
         points = {j: PointState(s.hx_m, s.hy_m, s.hvx_m_s, s.hvy_m_s) for j, s in neighbours.items()}
-        pairs = classify_pairs(self._own.point, points, cfg.target.parent_id, cfg.bounds)
+        pairs = classify_pairs(self._own.point if own_point is None else own_point, points,
+                               cfg.target.parent_id, cfg.bounds)
         for j in cfg.peer_ids:  # unseen at the start: treat as out of range (collision term)
             if j not in pairs and j != cfg.target.parent_id:
                 pairs[j] = EdgeKind.COLLISION

@@ -57,13 +57,17 @@ class NeighbourTable:
         States kept per robot (more where injected faults make a pick reach further back).
     usable : callable, optional
         Injected faults: which states a pick may use (see ``Usable``); None: every state.
+    expected : callable, optional
+        Injected crashes: ``expected(robot, required_stamp_ns)``, whether that robot publishes the
+        state lockstep would wait for (not while its firmware is down); None: every robot does.
     """
 
     def __init__(self, peers: Iterable[int], cell_size_m: float, history: int = HISTORY,
-                 usable: Usable | None = None) -> None:
+                 usable: Usable | None = None, expected: Callable[[int, int], bool] | None = None) -> None:
         self.peers = frozenset(peers)
         self.history = max(HISTORY, int(history))
         self.usable = usable
+        self.expected = expected
         self.cell_size_m = float(cell_size_m)
         self.partners: frozenset[int] = frozenset()
         self.own_cell: Cell | None = None
@@ -134,8 +138,10 @@ class NeighbourTable:
 
     def missing(self, required_stamp_ns: int) -> list[int]:
         """The awaited robots without a state stamped at or after ``required_stamp_ns`` yet."""
+        expected = self.expected
         return [j for j in self.awaited()
-                if not any(s.stamp_ns >= required_stamp_ns for s in self._history.get(j, ()))]
+                if (expected is None or expected(j, required_stamp_ns))
+                and not any(s.stamp_ns >= required_stamp_ns for s in self._history.get(j, ()))]
 
     def pick(self, required_stamp_ns: int) -> dict[int, NeighbourState]:
         """Lockstep: each robot's latest state stamped at or before ``required_stamp_ns``.

@@ -21,8 +21,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -36,7 +40,7 @@ from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_
 from firmware_py.neighbour_table import NeighbourTable
 from hil.canbus import open_bus, quiet_socketcand_client_logs
 from hil.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns
-from hil.faults import NeighbourFaults
+from hil.faults import CRASH_EXIT_CODE, CrashSchedule, NeighbourFaults
 from hil.fleet import firmware_config
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.scenario import GAIN_KEYS, load_scenario
@@ -59,7 +63,11 @@ class FirmwareProcess:
         self.robot = args.robot
         self.scenario = load_scenario(args.scenario)
         self.config = firmware_config(self.scenario, self.robot)
-        self.core = FirmwareCore(self.config)
+        self.crashes = CrashSchedule(self.scenario)
+        self.crash = self.crashes.of(self.robot)
+        self.joined_ns = -self.config.period_ns  # the first stamp this life may use (later after a restart)
+        self.resumed_from: dict[str, Any] | None = None  # the checkpoint a restarted firmware resumed from
+        self.core = self._restarted_core() if args.restart else FirmwareCore(self.config)
         self.codec = RobotCanCodec.load_file()
         self.frames = FirmwareFrames(self.codec)
         quiet_socketcand_client_logs()
@@ -73,7 +81,8 @@ class FirmwareProcess:
         self.neighbours = NeighbourTable(
             self.config.peer_ids, self.scenario.bounds.l_max_m,
             history=NeighbourFaults.history_needed(self.scenario) if self.neighbour_faults else 0,
-            usable=self.neighbour_faults.usable if self.neighbour_faults else None)
+            usable=self._usable() if self.neighbour_faults or args.restart else None,
+            expected=self._expected if self.crashes.crashes or args.restart else None)
         self.stale_neighbour_ticks = 0  # ticks with a partner's state lost (stale or never received)
         self.compute = LatencyStats()
         self.neighbour_wait = LatencyStats()  # lockstep: waiting for and picking the neighbour states
@@ -89,6 +98,57 @@ class FirmwareProcess:
         self._feedback_rx_ns = 0
         self.ready_token: object | None = None  # the start-up barrier's liveliness token, held while running
         self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
+
+    # ----- injected crash and restart (hil.faults.CrashSchedule) -----
+    def _checkpoint_path(self) -> Path:
+        return self.args.run_dir / "state" / f"robot{self.robot}.json"
+
+    def _restarted_core(self) -> FirmwareCore:
+        """A firmware restarted after a crash: pose and encoder counts from its checkpoint, the law
+        built from the fleet's start states (known from the configuration, as on the first start)."""
+        checkpoint = json.loads(self._checkpoint_path().read_text())
+        self.resumed_from = checkpoint
+        pose, counts = checkpoint["pose"], checkpoint["counts"]
+        self.config = dataclasses.replace(self.config, initial_pose=(pose[0], pose[1], pose[2]),
+                                          initial_counts=(counts[0], counts[1]))
+        core = FirmwareCore(self.config)
+        start = {j: FirmwareCore(firmware_config(self.scenario, j)).initial_state()
+                 for j in range(self.scenario.robot_count)}
+        core.build_controller(start)
+        return core
+
+    def _write_checkpoint(self, tick: int, feedback: WheelFeedbackSample) -> None:
+        """What a robot keeps in non-volatile memory: its pose estimate after ``tick`` and the counts it used."""
+        est = self.core.own.estimate
+        path = self._checkpoint_path()
+        path.parent.mkdir(exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"tick": tick, "pose": [est.x_m, est.y_m, est.theta_rad],
+                                   "counts": [feedback.counts_right, feedback.counts_left]}))
+        os.replace(tmp, path)
+
+    def _crash_now(self) -> None:
+        """The injected crash: a hard fault (no clean-up, no goodbye on any bus); what this life
+        counted goes to timing/robot<k>_crashed.json for the record."""
+        print(f"robot {self.robot}: injected crash at tick {self.ticks_done}", file=sys.stderr, flush=True)
+        try:
+            self.write_timing(suffix="_crashed")
+        finally:
+            os._exit(CRASH_EXIT_CODE)
+
+    def _usable(self) -> Callable[[int, int, int], bool]:
+        faults = self.neighbour_faults
+
+        def usable(j: int, stamp_ns: int, required_ns: int) -> bool:
+            # A restarted firmware uses no state older than its new life (what it heard before
+            # its first tick depends on when it subscribed).
+            return stamp_ns >= self.joined_ns and (faults is None or faults.usable(j, stamp_ns, required_ns))
+        return usable
+
+    def _expected(self, j: int, required_ns: int) -> bool:
+        """Lockstep: whether to wait for robot j's state stamped ``required_ns`` (a crashed robot
+        publishes none while down; a restarted firmware waits for none from before its new life)."""
+        return required_ns >= self.joined_ns and self.crashes.publishes(j, required_ns)
 
     def _ground_link(self, args: RigArgs) -> GroundLink | None:
         settings = self.scenario.mavlink
@@ -133,6 +193,8 @@ class FirmwareProcess:
     def _note_departures(self) -> None:
         _appeared, gone = self.presence.poll()
         for j in gone:
+            if self.crashes.of(j) is not None:
+                continue  # an injected crash: the schedule, not the token, says when it is back
             if j in self.neighbours.peers and j not in self.neighbours.dead:
                 self.neighbours.dead.add(j)
                 print(f"robot {self.robot}: neighbour {j} left (liveliness lost)", file=sys.stderr, flush=True)
@@ -212,16 +274,24 @@ class FirmwareProcess:
                     return
                 continue
             idle_since, idle_limit_s = time.monotonic(), running_limit_s
+            feedback_dt_s = None
+            if self.resumed_from is not None and expected == 0:  # restarted: this life starts at this SYNC
+                expected = sync.tick
+                self.joined_ns = expected * self.config.period_ns
+                feedback_dt_s = (expected - int(self.resumed_from["tick"])) * self.config.period_s
             tick = expected  # SYNC carries the tick mod 2^32: keep the full count here
             if sync.tick != tick & 0xFFFF_FFFF:
                 print(f"robot {self.robot}: SYNC({sync.tick}) while expecting {tick}", file=sys.stderr)
+            if self.crash is not None and tick == self.crash.tick and not self.args.restart:
+                self._crash_now()
             if tick == 0:
                 self._publish(self.core.initial_state())
             t0 = monotonic_ns()
             neighbours = self._states_for(tick)
             feedback = self.frames.feedback() or WheelFeedbackSample(0, 0, 0.0, 0.0)
             t1 = monotonic_ns()
-            out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours)
+            out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours,
+                                 feedback_dt_s=feedback_dt_s)
             t2 = monotonic_ns()
             self.stale_neighbour_ticks += bool(self.core.lost_neighbours)
             self._send(out.right_v, out.left_v)
@@ -230,6 +300,8 @@ class FirmwareProcess:
             self.can_send.add(monotonic_ns() - t2)
             if tick % every == 0:
                 self._publish(self.core.published_state())
+                if self.crash is not None and not self.args.restart:
+                    self._write_checkpoint(tick, feedback)
             self._service_ground(self.config.tick_time_s(tick))
             expected += 1
             self.ticks_done = expected
@@ -279,12 +351,13 @@ class FirmwareProcess:
             self.ticks_done = tick + 1
         self.overruns, self.skipped = loop.overruns, loop.skipped
 
-    def write_timing(self) -> None:
+    def write_timing(self, suffix: str = "") -> None:
         out = self.args.run_dir / "timing"
         out.mkdir(parents=True, exist_ok=True)
         stats = self.frames.stats
-        (out / f"robot{self.robot}.json").write_text(json.dumps({
+        (out / f"robot{self.robot}{suffix}.json").write_text(json.dumps({
             "robot": self.robot, "mode": self.args.mode, "ticks": self.ticks_done, "cpu_s": self.loop_cpu_s,
+            "restarted_at_tick": None if self.resumed_from is None else self.joined_ns // self.config.period_ns,
             "overruns": self.overruns, "skipped_cycles": self.skipped, "stale_feedback_cycles": self.stale_cycles,
             "wake_lateness_us": self.wake_lateness.summary(),
             "compute_us": self.compute.summary(),
@@ -310,7 +383,7 @@ class FirmwareProcess:
             "gains": dataclasses.asdict(self.core.config.gains),
         }, indent=2) + "\n")
         # The samples behind the summaries (timing.png plots their distributions) [ns].
-        np.savez_compressed(out / f"robot{self.robot}_samples.npz", compute=self.compute.samples(),
+        np.savez_compressed(out / f"robot{self.robot}{suffix}_samples.npz", compute=self.compute.samples(),
                             feedback_to_voltage=self.feedback_to_voltage.samples(),
                             wake_lateness=self.wake_lateness.samples())
 

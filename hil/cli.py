@@ -101,9 +101,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         record, failure, written = run_inprocess(scenario, progress=not args.quiet), None, False
         interrupted = 0
     else:
-        from hil.launcher import RigError, RigSetupError, run_rig, use_kernel_can
+        from hil.launcher import RigError, RigSetupError, check_rig_faults, run_rig, use_kernel_can
 
         try:
+            check_rig_faults(scenario, args.mode)
             use_kernel_can(args.can, scenario.robot_count)
         except RigSetupError as exc:
             raise UsageError(str(exc)) from None

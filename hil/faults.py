@@ -15,6 +15,19 @@ faults to the same frames and states (the same ``truth.csv``, tested):
   counter. SYNC is exempt: it is the simulator's clock (absent on a real
   robot, the DBC says), and losing it would fault the simulation, not the
   robot.
+- Firmware crash (``crash``, rig only): :class:`CrashSchedule`. The firmware
+  itself aborts on SYNC of the crash tick, before its command (a hard fault:
+  exit ``CRASH_EXIT_CODE``, no clean-up); with ``restart = "on-failure"``
+  the launcher starts it again at once and the plant, at the restart tick
+  (``start_s + duration_s``), waits for the new process's ready token
+  before sending that tick's frames, so the rejoin happens at the same tick
+  in every run. In between, the plant does not wait for the robot's
+  command (its driver's watchdog zeroes the voltage) and no other firmware
+  waits for its states; they go stale and the law treats it as lost. The
+  restarted firmware resumes from the checkpoint it wrote at its last
+  exchange tick (pose estimate and encoder counts: a robot's non-volatile
+  memory) and integrates the motion of the gap from the counts; its
+  adaptive law starts again from zero.
 - Neighbour states (``neighbour_loss``, ``neighbour_delay``, ``partition``):
   :class:`NeighbourFaults`, one per receiving robot, decided by (seed,
   fault, receiver, sender, stamp). The transport still carries every state
@@ -37,6 +50,7 @@ from hil.scenario import Scenario
 
 Frame = tuple[int, bytes]
 
+CRASH_EXIT_CODE = 70  # how an injected firmware crash exits (EX_SOFTWARE): the launcher tells it from a real death
 CAN_KINDS = ("can_loss", "can_corrupt", "can_delay")
 NEIGHBOUR_KINDS = ("neighbour_loss", "neighbour_delay", "partition")
 TO_FIRMWARE, TO_DRIVER = 0, 1  # the two directions of a robot's bus, as the plant sees them
@@ -143,6 +157,40 @@ class CanFaults:
             else:
                 pending.setdefault(due, []).append(frame)
         return out
+
+
+@dataclass(frozen=True)
+class Crash:
+    """Robot ``robot``'s firmware aborts at ``tick``; restarted at ``restart_tick`` (None: never)."""
+
+    robot: int
+    tick: int
+    restart_tick: int | None
+
+
+class CrashSchedule:
+    """The scenario's ``crash`` faults, as ticks (at most the first per robot)."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        rate = scenario.control_rate_hz
+        self.crashes: dict[int, Crash] = {}
+        for f in scenario.faults_of("crash"):
+            assert f.target is not None  # the scenario requires it
+            first, end = f.ticks(rate)
+            self.crashes.setdefault(f.target, Crash(f.target, first, end if f.restart == "on-failure" else None))
+        self.period_ns = scenario.period_ns
+
+    def of(self, robot: int) -> Crash | None:
+        return self.crashes.get(robot)
+
+    def down(self, robot: int, tick: int) -> bool:
+        """Whether ``robot``'s firmware is down (crashed, not yet restarted) at ``tick``."""
+        crash = self.crashes.get(robot)
+        return crash is not None and crash.tick <= tick and (crash.restart_tick is None or tick < crash.restart_tick)
+
+    def publishes(self, robot: int, stamp_ns: int) -> bool:
+        """Whether ``robot`` publishes a state stamped ``stamp_ns`` (not while it is down)."""
+        return stamp_ns < 0 or not self.down(robot, stamp_ns // self.period_ns)
 
 
 @dataclass

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from hil.canbus import vcan_available
+from hil.faults import CRASH_EXIT_CODE, CrashSchedule
 from hil.inprocess import RunRecord
 from hil.lifeline import Interrupted, Lifeline
 from hil.mavlink_router import MavlinkRouter
@@ -113,6 +114,7 @@ class RigOutcome:
     interrupted: int = 0  # the signal that stopped the run (SIGINT, SIGTERM, SIGHUP), 0: none
     children: dict[str, int] = field(default_factory=dict)  # name -> pid
     mavlink_router: dict[str, Any] | None = None  # the router's counters
+    restarts: list[int] = field(default_factory=list)  # per robot: firmware restarted after an injected crash
 
 
 def _spawn(name: str, argv: list[str], logs: Path, lifeline: Lifeline, stdout_pipe: bool = False) -> _Child:
@@ -185,6 +187,20 @@ class RigPorts:
     zenoh_credentials: Mapping[str, Path] | None = None
 
 
+def check_rig_faults(scenario: Scenario, mode: str) -> None:
+    """Refuse injected faults the mode cannot have: a crash needs lockstep.
+
+    Raises
+    ------
+    RigSetupError
+        Naming the fault's key.
+    """
+    crash = scenario.faults_of("crash")
+    if crash and mode != "lockstep":
+        raise RigSetupError(f"scenario key 'faults[{crash[0].index}].kind' = \"crash\" needs --mode lockstep (a "
+                            "restarted firmware rejoins at its restart tick; real time has no such tick)")
+
+
 def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, can: str = "auto",
             kill_robot_at: tuple[int, float] | None = None,
             on_started: Callable[[RigPorts], None] | None = None,
@@ -210,6 +226,9 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     use_kernel = use_kernel_can(can, n)  # before anything is written
     if kill_robot_at is not None and not (0 <= kill_robot_at[0] < n and kill_robot_at[1] >= 0.0):
         raise RigSetupError(f"kill_robot_at needs a robot in 0..{n - 1} and a time >= 0 s, got {kill_robot_at}")
+    check_rig_faults(scenario, mode)
+    crashes = CrashSchedule(scenario)
+    outcome_restarts = [0] * n
     for sub in ("can", "logs", "timing"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(scenario.to_toml(), encoding="utf-8")
@@ -270,8 +289,19 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                 threading.Thread(target=_pump_lines, args=(plant.popen.stdout, lines, plant.log), daemon=True).start()
                 cpu_start = time.process_time()
                 medium_children = [c for c in children if c.name == "vcan_medium"]
+
+                def restart(k: int) -> _Child:
+                    """The launcher's supervision policy "on-failure": start the crashed firmware again."""
+                    outcome_restarts[k] += 1
+                    child = _spawn(f"robot{k}-restart{outcome_restarts[k]}",
+                                   ["-m", "firmware_py.process", *argv_of(robot_principal(k), robot=k, restart=True)],
+                                   logs, lifeline)
+                    children.append(child)
+                    outcome.children[child.name] = child.pid
+                    return child
+
                 outcome.failure = _supervise(scenario, plant, firmware, medium_children, lines, progress,
-                                             kill_robot_at)
+                                             kill_robot_at, crashes, restart)
                 # Its routers (Zenoh, MAVLink) and the supervision, while the rig ran.
                 launcher_cpu_s = time.process_time() - cpu_start
             finally:
@@ -294,6 +324,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             mavlink_router.stop()
         if secrets_dir is not None:
             shutil.rmtree(secrets_dir, ignore_errors=True)  # every process that read it is stopped
+    outcome.restarts = outcome_restarts
     total_wall = time.monotonic() - start
     if launcher_cpu_s is not None:
         (out / "timing").mkdir(exist_ok=True)
@@ -303,6 +334,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
         columns, truth = read_truth_csv(truth_path)
         timing = collect_timing(out, scenario)
         timing["total_wall_s"] = total_wall  # with start-up and shutdown of every process
+        if crashes.crashes:
+            timing["restarts"] = outcome_restarts
         plant_timing = timing.get("plant")
         # The run's wall time is the plant's stepping time, from SYNC(0) to its last tick.
         wall = (float(plant_timing["wall_s"]) if isinstance(plant_timing, dict) and plant_timing.get("wall_s")
@@ -315,8 +348,15 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
 
 
 def _supervise(scenario: Scenario, plant: _Child, firmware: list[_Child], others: list[_Child],
-               lines: queue.Queue[str], show: bool, kill_robot_at: tuple[int, float] | None) -> str | None:
-    """Follow the plant's progress; end the run when it is done or when a process dies."""
+               lines: queue.Queue[str], show: bool, kill_robot_at: tuple[int, float] | None,
+               crashes: CrashSchedule | None = None, restart: Callable[[int], _Child] | None = None) -> str | None:
+    """Follow the plant's progress; end the run when it is done or when a process dies.
+
+    A firmware that exits with ``CRASH_EXIT_CODE`` where the scenario injects its crash is no
+    failure: with ``restart = "on-failure"`` it is started again at once (``restart``), with
+    ``"never"`` it stays down (its driver's watchdog holds the robot)."""
+    crashed: set[int] = set()
+    stays_down: set[str] = set()  # crashed firmware with restart = "never"
     bar = Progress(f"{scenario.name} [rig]", scenario.duration_s, enabled=show)
     sim_t = 0.0
     started = False  # the plant reported its first tick: every firmware passed the start barrier
@@ -346,7 +386,18 @@ def _supervise(scenario: Scenario, plant: _Child, firmware: list[_Child], others
             victim.popen.send_signal(signal.SIGKILL)
             kill_robot_at = None
         if failure is None:
+            for k, child in enumerate(firmware):
+                crash = crashes.of(k) if crashes is not None else None
+                if crash is None or k in crashed or child.popen.poll() != CRASH_EXIT_CODE:
+                    continue
+                crashed.add(k)  # at most one injected crash per robot
+                if crash.restart_tick is not None and restart is not None:
+                    firmware[k] = restart(k)
+                else:
+                    stays_down.add(child.name)
             for child in [*firmware, *others]:
+                if child.name in stays_down:
+                    continue
                 status = child.popen.poll()
                 # A firmware exits 0 after its last tick; the medium runs until we stop it.
                 died = status is not None and (status != 0 or (child in others and not done))

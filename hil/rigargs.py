@@ -39,6 +39,7 @@ class RigArgs:
     ready_timeout_s: float = READY_TIMEOUT_S  # longer where start-up is slow (an emulated guest: minutes)
     command_timeout_s: float = COMMAND_TIMEOUT_S  # longer where a tick can take seconds (an emulated guest)
     zenoh_credentials: Path | None = None  # this process's credentials file; None: a router without security
+    restart: bool = False  # a firmware restarted by the launcher after an injected crash (hil.faults)
 
     def bus_config(self, robot: int) -> BusConfig:
         """The bus of robot ``robot``: ``vcan{robot}`` on the medium, or a kernel SocketCAN interface."""
@@ -73,6 +74,8 @@ class RigArgs:
             argv += ["--command-timeout", repr(self.command_timeout_s)]
         if self.zenoh_credentials is not None:
             argv += ["--zenoh-credentials", str(self.zenoh_credentials)]
+        if self.restart:
+            argv.append("--restart")
         return argv
 
 
@@ -94,6 +97,8 @@ def parse_rig_args(argv: list[str] | None, prog: str, needs_robot: bool) -> RigA
                         help="lockstep plant: a robot silent for S s (wall) is marked dead")
     parser.add_argument("--zenoh-credentials", type=Path, metavar="FILE",
                         help="this process's Zenoh user and password (a JSON file of mode 0600)")
+    parser.add_argument("--restart", action="store_true",
+                        help="firmware restarted after an injected crash: resume from its checkpoint")
     a = parser.parse_args(argv)
     if a.can_interface == "socketcand" and a.can_port is None:
         parser.error("--can-port is required with --can-interface socketcand")
@@ -102,7 +107,7 @@ def parse_rig_args(argv: list[str] | None, prog: str, needs_robot: bool) -> RigA
             parser.error(f"--{name.replace('_', '-')} must be a positive number of seconds, got {getattr(a, name)}")
     return RigArgs(a.scenario, a.run_dir, a.mode, a.router_port, a.can_interface, a.can_port,
                    a.channel_prefix, a.robot, a.mavlink_port, a.ready_timeout, a.command_timeout,
-                   a.zenoh_credentials)
+                   a.zenoh_credentials, a.restart)
 
 
 class StopRequest:

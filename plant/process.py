@@ -23,10 +23,10 @@ import time
 import can
 import numpy as np
 
-from firmware_py.neighbour_link import wait_ready
+from firmware_py.neighbour_link import PresenceWatcher, wait_ready
 from hil.canbus import open_bus, quiet_socketcand_client_logs, send_batch
 from hil.clock import monotonic_ns, sleep_until_ns
-from hil.faults import CanFaults
+from hil.faults import CanFaults, CrashSchedule
 from hil.fleet import build_plant, driver_config
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.rundir import write_truth_csv
@@ -36,6 +36,7 @@ from hil.zenoh_setup import open_client
 from plant.driver import DriverPair
 from plant.simulator import truth_columns
 from protocols.can_codec import RobotCanCodec, Sync, wrap_uint32
+from protocols.neighbour import ready_key_all
 
 STATUS_PERIOD_S = 0.02  # driver heartbeat at 50 Hz of simulated time (well inside the 50 ms watchdog)
 PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
@@ -54,6 +55,10 @@ class PlantRig:
         quiet_socketcand_client_logs()
         self.buses = [open_bus(args.bus_config(k)) for k in range(n)]
         self.can_faults = CanFaults.for_scenario(scenario)  # None: no CAN fault in the scenario
+        self.crashes = CrashSchedule(scenario)
+        self.ready_watch: PresenceWatcher | None = None  # with injected crashes: who is ready, who left
+        self._left: set[int] = set()  # robots whose ready token went away (a crashed firmware)
+        self.rejoined: list[int] = []  # ticks at which a restarted firmware rejoined
         self.cmd_id = codec.ids.motor_voltage_cmd
         self.period_ns = scenario.period_ns
         self.status_every = max(1, round(STATUS_PERIOD_S / (self.period_ns * 1e-9)))
@@ -99,7 +104,8 @@ class PlantRig:
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
         for k, bus in enumerate(self.buses):
-            command = _await_command(bus, self.cmd_id, timeout_s if self.alive[k] else 0.0)
+            down = self.crashes.down(k, tick)  # an injected crash: no command is coming, nothing to wait for
+            command = _await_command(bus, self.cmd_id, timeout_s if self.alive[k] and not down else 0.0)
             if self.can_faults is not None:
                 for frame in self.can_faults[k].to_driver(tick, [] if command is None else [command]):
                     self.drivers[k].receive(*frame, now_ns)
@@ -109,11 +115,34 @@ class PlantRig:
                 self.latency[k].add(monotonic_ns() - self.sent_ns[k])
                 continue
             self.missing[k] += 1
-            if self.alive[k]:
+            if self.alive[k] and not down:
                 self.alive[k] = False
                 print(f"plant: no voltage command from robot {k} at tick {tick}; its driver watchdog "
                       "takes over", file=sys.stderr, flush=True)
         self.command_wait.add(monotonic_ns() - t0)
+
+    def await_restarts(self, tick: int, timeout_s: float) -> None:
+        """Lockstep, injected crashes: at a restart tick, wait for the restarted firmware's ready token
+        (a new one: the crashed process's went away) before this tick's frames, so it rejoins here."""
+        if self.ready_watch is None:
+            return
+        for k, crash in self.crashes.crashes.items():
+            if crash.restart_tick != tick:
+                continue
+            deadline = time.monotonic() + timeout_s
+            while True:
+                _appeared, gone = self.ready_watch.poll()
+                self._left |= gone
+                if k in self._left and k in self.ready_watch.alive():
+                    self._left.discard(k)
+                    self.rejoined.append(tick)
+                    break
+                if time.monotonic() > deadline or StopRequest.requested:
+                    print(f"plant: robot {k} not back by tick {tick}; its driver watchdog keeps it stopped",
+                          file=sys.stderr, flush=True)
+                    self.alive[k] = False
+                    break
+                time.sleep(0.01)
 
     def drain_commands(self, tick: int) -> None:
         """Real time: take whatever commands arrived since the last tick."""
@@ -150,9 +179,12 @@ class PlantRig:
             "physics_us": self.physics.summary(), "can_send_us": self.can_send.summary(),
             "command_wait_us": self.command_wait.summary(),
             "can_faults": None if self.can_faults is None else [f.stats.as_dict() for f in self.can_faults],
+            "rejoined_at_ticks": self.rejoined,
         }, indent=2) + "\n")
 
     def close(self) -> None:
+        if self.ready_watch is not None:
+            self.ready_watch.close()
         for bus in self.buses:
             bus.shutdown()
 
@@ -164,6 +196,8 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
     start_wall, start_cpu = time.monotonic(), time.process_time()
     try:
         try:
+            if rig.crashes.crashes and args.mode == "lockstep":
+                rig.ready_watch = PresenceWatcher(session, ready_key_all())
             wait_ready(session, list(range(rig.n)), args.ready_timeout_s)
         except TimeoutError as exc:
             print(f"plant: {exc}", file=sys.stderr)
@@ -175,6 +209,7 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
             if StopRequest.requested:
                 break
             if args.mode == "lockstep":
+                rig.await_restarts(tick, args.ready_timeout_s)
                 rig.send_feedback(tick)
                 rig.await_commands(tick, command_timeout_s)
                 rig.integrate(tick)

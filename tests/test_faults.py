@@ -235,3 +235,45 @@ def test_lockstep_rig_with_faults_matches_inprocess_bit_for_bit(tmp_path) -> Non
     assert plant["can_faults"][2]["delayed"]["to_driver"] == reference.faults["can"][2]["delayed"]["to_driver"]
     robot4 = json.loads((tmp_path / "timing" / "robot4.json").read_text())
     assert robot4["neighbour_faults"]["partitioned"] > 0 and robot4["stale_neighbour_ticks"] > 0
+
+
+CRASH = '\n[[faults]]\nkind = "crash"\ntarget = 4\nstart_s = 0.3\nduration_s = 0.3\nrestart = "on-failure"\n'
+
+
+def test_a_crash_needs_lockstep() -> None:
+    from hil.launcher import RigSetupError, check_rig_faults
+
+    with pytest.raises(RigSetupError, match=r"'faults\[0\].kind' = \"crash\" needs --mode lockstep"):
+        check_rig_faults(_faulted(CRASH), "realtime")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_crashed_firmware_is_restarted_and_rejoins_at_its_restart_tick(tmp_path) -> None:  # noqa: ANN001
+    from hil.launcher import run_rig
+    from hil.metrics import TruthView
+    from hil.rundir import build_summary
+
+    s = _faulted(CRASH, duration_s=1.0)
+    outcome = run_rig(s, "lockstep", tmp_path, progress=False)
+    assert outcome.failure is None, outcome.failure
+    assert outcome.restarts == [0, 0, 0, 0, 1] and "robot4-restart1" in outcome.children
+    for pid in outcome.children.values():  # every process it started is gone, the restarted one too
+        with pytest.raises(ProcessLookupError):
+            __import__("os").kill(pid, 0)
+    plant = json.loads((tmp_path / "timing" / "plant.json").read_text())
+    assert plant["rejoined_at_ticks"] == [300]  # the restart tick, 0.6 s: the same in every run
+    assert plant["missing_commands"] == [0, 0, 0, 0, 150]  # ticks 150-299: down
+    assert plant["watchdog_trips"] == [0, 0, 0, 0, 1]  # its driver covered the gap
+    view = TruthView.of(outcome.record.truth, s.robot_count)
+    assert np.all(view.u[175:300, 4] == 0.0)  # zero volts from 50 ms after its last command until it is back
+    assert np.all(view.u[302:, 4] != 0.0)  # it drives again
+    assert np.all(view.u[10:, :4] != 0.0)  # and the others never stopped
+    robot4 = json.loads((tmp_path / "timing" / "robot4.json").read_text())
+    assert robot4["restarted_at_tick"] == 300 and robot4["ticks"] == 500
+    assert json.loads((tmp_path / "timing" / "robot4_crashed.json").read_text())["ticks"] == 150
+    # Its pose estimate resumed from the checkpoint, the gap integrated from the counts: still where it is.
+    est = json.loads((tmp_path / "state" / "robot4.json").read_text())  # the first life's last checkpoint
+    assert est["tick"] == 140 and abs(est["pose"][0] - view.x[140, 4]) < 0.01
+    detected = build_summary(outcome.record)["faults"]["detected"]
+    assert detected["restarts"] == [0, 0, 0, 0, 1] and detected["watchdog_trips"][4] == 1
