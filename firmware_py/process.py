@@ -32,6 +32,7 @@ import can
 import numpy as np
 
 from firmware_py.can_frames import FirmwareFrames
+from firmware_py.feedback_gate import FeedbackGate
 from firmware_py.firmware import FirmwareCore, WheelFeedbackSample
 from firmware_py.ground_link import GroundLink, gain_parameters
 from firmware_py.mavlink_port import UdpMavlinkPort
@@ -68,6 +69,9 @@ class FirmwareProcess:
         self.joined_ns = -self.config.period_ns  # the first stamp this life may use (later after a restart)
         self.resumed_from: dict[str, Any] | None = None  # the checkpoint a restarted firmware resumed from
         self.core = self._restarted_core() if args.restart else FirmwareCore(self.config)
+        self.gate = FeedbackGate(self.config.period_s) if self.resumed_from is None else FeedbackGate(
+            self.config.period_s, int(self.resumed_from["tick"]),
+            WheelFeedbackSample(*self.resumed_from["counts"], 0.0, 0.0))  # lockstep: complete feedback only
         self.codec = RobotCanCodec.load_file()
         self.frames = FirmwareFrames(self.codec)
         quiet_socketcand_client_logs()
@@ -240,6 +244,7 @@ class FirmwareProcess:
             decoded = self.frames.accept(msg.arbitration_id, bytes(msg.data))
             if isinstance(decoded, Sync):
                 return decoded
+            self.gate.arrived(decoded)
             if isinstance(decoded, WheelFeedback):
                 self._feedback_rx_ns = monotonic_ns()
             msg = self.bus.recv(timeout=timeout_s)
@@ -274,11 +279,9 @@ class FirmwareProcess:
                     return
                 continue
             idle_since, idle_limit_s = time.monotonic(), running_limit_s
-            feedback_dt_s = None
             if self.resumed_from is not None and expected == 0:  # restarted: this life starts at this SYNC
                 expected = sync.tick
                 self.joined_ns = expected * self.config.period_ns
-                feedback_dt_s = (expected - int(self.resumed_from["tick"])) * self.config.period_s
             tick = expected  # SYNC carries the tick mod 2^32: keep the full count here
             if sync.tick != tick & 0xFFFF_FFFF:
                 print(f"robot {self.robot}: SYNC({sync.tick}) while expecting {tick}", file=sys.stderr)
@@ -288,7 +291,7 @@ class FirmwareProcess:
                 self._publish(self.core.initial_state())
             t0 = monotonic_ns()
             neighbours = self._states_for(tick)
-            feedback = self.frames.feedback() or WheelFeedbackSample(0, 0, 0.0, 0.0)
+            feedback, feedback_dt_s = self.gate.take(tick, self.frames.feedback())
             t1 = monotonic_ns()
             out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours,
                                  feedback_dt_s=feedback_dt_s)
@@ -373,6 +376,7 @@ class FirmwareProcess:
             "output_digest": self.core.output_digest,
             "neighbours_given_up": sorted(self.neighbours.dead),
             "stale_neighbour_ticks": self.stale_neighbour_ticks,
+            "held_feedback_ticks": self.gate.held_ticks,
             "neighbour_faults": (None if self.neighbour_faults is None
                                  else dataclasses.asdict(self.neighbour_faults.stats)),
             "mavlink_us": self.mavlink_time.summary(),

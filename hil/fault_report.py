@@ -5,7 +5,8 @@ did (``hil.faults``: CAN frames lost, corrupted and delayed per bus and
 direction; neighbour states hidden by loss or partition and delayed per
 receiver). Detected: what the firmware and drivers saw of it, from their
 own counters (frames refused by reason: bad CRC or length, out of
-sequence at the firmware, commands refused by the drivers; ticks with a
+sequence at the firmware, commands refused by the drivers; ticks a firmware
+held its estimate for want of a complete feedback sample; ticks with a
 partner's state stale; neighbours given up; watchdog trips; restarts).
 The objectives during and after each fault are ``hil.metrics.fault_windows``.
 """
@@ -44,6 +45,7 @@ def detected(scenario: Scenario, inprocess: dict[str, Any], timing: dict[str, An
         neighbour = None if all(x is None for x in neighbour) else neighbour
         firmware = [{"bad_frames": r.get("bad_frames", 0), "out_of_sequence_frames": r.get("out_of_sequence_frames", 0),
                      "stale_neighbour_ticks": r.get("stale_neighbour_ticks", 0),
+                     "held_feedback_ticks": r.get("held_feedback_ticks", 0),
                      "neighbours_given_up": r.get("neighbours_given_up", [])} for r in per]
         drivers = [{"rejected_commands": (plant.get("rejected_commands") or [0] * n)[k],
                     "watchdog_trips": (plant.get("watchdog_trips") or [0] * n)[k]} for k in range(n)]
@@ -60,6 +62,7 @@ def detected(scenario: Scenario, inprocess: dict[str, Any], timing: dict[str, An
             "drivers_refused_commands": [d["rejected_commands"] for d in drivers],
         },
         "stale_neighbour_ticks": [f["stale_neighbour_ticks"] for f in firmware],
+        "held_feedback_ticks": [f.get("held_feedback_ticks", 0) for f in firmware],
         "neighbours_given_up": [f["neighbours_given_up"] for f in firmware],
         "watchdog_trips": [d["watchdog_trips"] for d in drivers],
         "restarts": list(restarts),
@@ -88,9 +91,10 @@ def report_lines(faults: dict[str, Any]) -> list[str]:
     if refused:
         lines += ["", "Detected, per robot: frames refused by the firmware for CRC or length "
                   f"{refused['firmware_bad_crc_or_length']}, out of sequence {refused['firmware_out_of_sequence']}; "
-                  f"commands refused by the drivers {refused['drivers_refused_commands']}; ticks with a partner's "
-                  f"state stale {d['stale_neighbour_ticks']}; neighbours given up {d['neighbours_given_up']}; "
-                  f"watchdog trips {d['watchdog_trips']}; restarts {d['restarts']}."]
+                  f"commands refused by the drivers {refused['drivers_refused_commands']}; ticks holding the "
+                  f"estimate for want of a complete feedback sample {d.get('held_feedback_ticks')}; ticks with a "
+                  f"partner's state stale {d['stale_neighbour_ticks']}; neighbours given up "
+                  f"{d['neighbours_given_up']}; watchdog trips {d['watchdog_trips']}; restarts {d['restarts']}."]
     windows = faults.get("windows") or []
     if windows:
         lines += ["", "| fault | window | (i) worst margin [m] | (ii) closest [m] | max e_l [m] | max e_phi [rad] "

@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from firmware_py.can_frames import FirmwareFrames
-from firmware_py.firmware import FirmwareCore, WheelFeedbackSample
+from firmware_py.feedback_gate import FeedbackGate
+from firmware_py.firmware import FirmwareCore
 from hil.faults import CanFaults, NeighbourFaults
 from hil.fleet import build_plant, driver_config, firmware_config
 from hil.progress import Progress
@@ -112,7 +113,7 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
     published: dict[int, NeighbourState] = {k: core.initial_state() for k, core in enumerate(cores)}
     can_faults = CanFaults.for_scenario(scenario)
     exchange = _FaultedExchange(scenario, published) if NeighbourFaults.for_robot(scenario, 0) else None
-    no_feedback = WheelFeedbackSample(0, 0, 0.0, 0.0)  # what a rig firmware uses before any feedback
+    gates = [FeedbackGate(core.config.period_s) for core in cores]  # as a lockstep firmware takes feedback
     stale_ticks = [0] * n
     ticks, period_ns, every = scenario.ticks, scenario.period_ns, scenario.exchange_every
     truth = np.empty((ticks, 1 + 9 * n))
@@ -135,9 +136,10 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
             else:
                 sent = list(drivers[k].feedback_frames(counts[k], currents[k]))
                 for arb_id, data in (sent if can_faults is None else can_faults[k].to_firmware(tick, sent)):
-                    frames[k].accept(arb_id, data)
+                    gates[k].arrived(frames[k].accept(arb_id, data))
                 neighbours = published if exchange is None else exchange.states_for(k, tick)
-                out = cores[k].step(tick, t_s, frames[k].feedback() or no_feedback, neighbours)
+                feedback, feedback_dt_s = gates[k].take(tick, frames[k].feedback())
+                out = cores[k].step(tick, t_s, feedback, neighbours, feedback_dt_s=feedback_dt_s)
                 if cores[k].lost_neighbours:
                     stale_ticks[k] += 1
                 command = [frames[k].voltage_frame(out.right_v, out.left_v)]
@@ -167,7 +169,8 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
             "can": None if can_faults is None else [c.stats.as_dict() for c in can_faults],
             "neighbour": None if exchange is None else [dataclasses.asdict(f.stats) for f in exchange.faults],
             "firmware": [{"bad_frames": f.stats.bad_frames, "out_of_sequence_frames": f.stats.out_of_sequence,
-                          "stale_neighbour_ticks": stale_ticks[k], "neighbours_given_up": []}
+                          "stale_neighbour_ticks": stale_ticks[k], "held_feedback_ticks": gates[k].held_ticks,
+                          "neighbours_given_up": []}
                          for k, f in enumerate(frames)],
             "drivers": [{"rejected_commands": d.rejected_commands, "watchdog_trips": d.watchdog_trips}
                         for d in drivers],
