@@ -119,16 +119,23 @@ class FirmwareProcess:
         start = {j: FirmwareCore(firmware_config(self.scenario, j)).initial_state()
                  for j in range(self.scenario.robot_count)}
         core.build_controller(start)
+        levels = getattr(core.controller, "levels", None)  # the paper's law: its adaptive weights
+        if levels is not None and checkpoint.get("weights") is not None:
+            levels.weights[:] = np.array(checkpoint["weights"])
         return core
 
     def _write_checkpoint(self, tick: int, feedback: WheelFeedbackSample) -> None:
-        """What a robot keeps in non-volatile memory: its pose estimate after ``tick`` and the counts it used."""
+        """What a robot keeps in non-volatile memory: its pose estimate after ``tick``, the counts it used
+        and the adaptive law's weights (learnt over the run: a law that starts them again from zero
+        beside a fleet in motion saturated its wheels for the rest of a 60 s run)."""
         est = self.core.own.estimate
+        levels = getattr(self.core.controller, "levels", None)
         path = self._checkpoint_path()
         path.parent.mkdir(exist_ok=True)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps({"tick": tick, "pose": [est.x_m, est.y_m, est.theta_rad],
-                                   "counts": [feedback.counts_right, feedback.counts_left]}))
+                                   "counts": [feedback.counts_right, feedback.counts_left],
+                                   "weights": None if levels is None else levels.weights.tolist()}))
         os.replace(tmp, path)
 
     def _crash_now(self) -> None:
@@ -280,6 +287,9 @@ class FirmwareProcess:
                 continue
             idle_since, idle_limit_s = time.monotonic(), running_limit_s
             if self.resumed_from is not None and expected == 0:  # restarted: this life starts at this SYNC
+                assert self.crash is not None and self.crash.restart_tick is not None
+                if sync.tick < self.crash.restart_tick:
+                    continue  # a tick of the gap (the plant runs on without us): not ours to compute
                 expected = sync.tick
                 self.joined_ns = expected * self.config.period_ns
             tick = expected  # SYNC carries the tick mod 2^32: keep the full count here

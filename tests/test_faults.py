@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -240,6 +241,18 @@ def test_lockstep_rig_with_faults_matches_inprocess_bit_for_bit(tmp_path) -> Non
 CRASH = '\n[[faults]]\nkind = "crash"\ntarget = 4\nstart_s = 0.3\nduration_s = 0.3\nrestart = "on-failure"\n'
 
 
+def test_crash_schedule_in_ticks() -> None:
+    from hil.faults import CrashSchedule
+
+    restarted = CrashSchedule(_faulted(CRASH))
+    assert restarted.of(4) is not None and restarted.of(3) is None
+    assert [restarted.down(4, t) for t in (149, 150, 299, 300)] == [False, True, True, False]
+    period = restarted.period_ns
+    assert restarted.publishes(4, -period) and not restarted.publishes(4, 150 * period)
+    never = CrashSchedule(_faulted(CRASH.replace('"on-failure"', '"never"')))
+    assert never.down(4, 10**6) and not never.publishes(4, 300 * period)  # down for good
+
+
 def test_a_crash_needs_lockstep() -> None:
     from hil.launcher import RigSetupError, check_rig_faults
 
@@ -277,3 +290,26 @@ def test_crashed_firmware_is_restarted_and_rejoins_at_its_restart_tick(tmp_path)
     assert est["tick"] == 140 and abs(est["pose"][0] - view.x[140, 4]) < 0.01
     detected = build_summary(outcome.record)["faults"]["detected"]
     assert detected["restarts"] == [0, 0, 0, 0, 1] and detected["watchdog_trips"][4] == 1
+
+
+@pytest.mark.slow
+def test_the_shipped_faults_scenario_compressed_keeps_i_and_ii_throughout_and_iii_after() -> None:
+    """hil/scenarios/faults.toml's CAN loss, neighbour delay and partition, moved to 8-14 s (the
+    partition 8-10 s) of a 30 s in-process run; its crash needs the rig (the restart test above)."""
+    from dataclasses import replace
+
+    from hil.metrics import evaluate
+
+    shipped = load_scenario(Path(__file__).parents[1] / "hil" / "scenarios" / "faults.toml")
+    assert [f.kind for f in shipped.faults] == ["can_loss", "neighbour_delay", "partition", "crash"]
+    loss, delay, partition, _crash = shipped.faults
+    s = shipped.with_overrides(duration_s=30.0, faults=(
+        replace(loss, start_s=8.0, duration_s=6.0), replace(delay, start_s=8.0, duration_s=6.0),
+        replace(partition, start_s=8.0, duration_s=2.0)))
+    result = evaluate(s, run_inprocess(s, progress=False).truth)
+    o = result["objectives"]
+    assert o["i_connectivity"]["pass"] and o["ii_collision"]["pass"]  # throughout
+    assert o["iii_formation"]["pass"] and o["iii_formation"]["after_s"] == 20.0  # after the faults
+    assert o["voltage"]["pass"]
+    assert all(w["during"]["i_pass"] and w["during"]["ii_pass"] for w in result["fault_windows"])
+    assert all(w["recovered_after_s"] is not None for w in result["fault_windows"])
