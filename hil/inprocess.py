@@ -92,7 +92,7 @@ def check_inprocess(scenario: Scenario) -> None:
     rig_only = [f for f in scenario.faults if f.kind in RIG_ONLY_FAULTS]
     if rig_only:
         raise ScenarioError(f"scenario key 'faults[{rig_only[0].index}].kind' = \"{rig_only[0].kind}\" needs "
-                            "the rig's processes (--mode lockstep or realtime), not --mode inprocess")
+                            "the rig's processes (--mode lockstep), not --mode inprocess")
 
 
 def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
