@@ -59,6 +59,12 @@ class GroundLink:
         self._reached = -1
         self._mission_arcs: list[float] = []
         self.applied: list[str] = []  # what the ground station changed, for the run record
+        self.motor_fault = False  # the drivers report a fault that stops the motors (SYS_STATUS health)
+        self._texts: list[tuple[str, bool]] = []  # STATUSTEXT to send at the next service
+
+    def announce(self, text: str, critical: bool = False) -> None:
+        """Send ``text`` to the ground station as a STATUSTEXT (critical or info) at the next service."""
+        self._texts.append((text, critical))
 
     def service(self, t_s: float) -> None:
         for datagram in self.port.poll():
@@ -66,6 +72,9 @@ class GroundLink:
                 self.port.send(reply)
         for action in self.vehicle.take_actions():
             self._apply(action, t_s)
+        for text, critical in self._texts:
+            self.port.send(self.vehicle.status_text(text, critical))
+        self._texts = []
         for message in self.vehicle.telemetry(t_s, self._state(t_s)):
             self.port.send(message)
         self._report_mission(t_s)
@@ -108,4 +117,4 @@ class GroundLink:
         speed, yaw_rate = geometry.body_rates(est.v_right_rad_s, est.v_left_rad_s)
         return VehicleState(t_s, est.x_m, est.y_m, est.theta_rad, speed * math.cos(est.theta_rad),
                             speed * math.sin(est.theta_rad), yaw_rate, self.bus_voltage_v,
-                            self.core.formation_errors())
+                            self.core.formation_errors(), self.motor_fault)

@@ -342,7 +342,8 @@ class VehicleState(NamedTuple):
     """What the firmware knows of itself at ``t_s`` [s] (world frame: x east, y north, theta CCW from east).
 
     Positions [m], heading [rad], velocities [m/s], yaw rate [rad/s, CCW], motor bus voltage [V],
-    formation errors by name (at most 10 ASCII characters, longer names are cut) [m or rad].
+    formation errors by name (at most 10 ASCII characters, longer names are cut) [m or rad],
+    whether the motor drivers report a fault.
     """
 
     t_s: float
@@ -354,6 +355,7 @@ class VehicleState(NamedTuple):
     yaw_rate_rad_s: float
     bus_voltage_v: float
     formation_errors: dict[str, float]
+    motor_fault: bool = False  # the motor drivers report a fault (over-current): SYS_STATUS says unhealthy
 
 
 class Arm(NamedTuple):
@@ -822,10 +824,16 @@ class MavlinkVehicle:
 
     def _sys_status(self, s: VehicleState) -> mav.MAVLink_message:
         sensors = mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_SENSOR_BATTERY
+        healthy = sensors & ~mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS if s.motor_fault else sensors
         st = self.stats
         errors = min(st.parse_errors + st.bad_signature + st.refused_unsigned, _UINT16_MAX)
-        return self._mav.sys_status_encode(sensors, sensors, sensors, 0, self._millivolts(s.bus_voltage_v), -1, -1,
+        return self._mav.sys_status_encode(sensors, sensors, healthy, 0, self._millivolts(s.bus_voltage_v), -1, -1,
                                            0, errors, 0, 0, 0, 0)
+
+    def status_text(self, text: str, critical: bool = False) -> bytes:
+        """A STATUSTEXT of ``text`` (ASCII, cut at 50 characters), severity critical or info."""
+        severity = mav.MAV_SEVERITY_CRITICAL if critical else mav.MAV_SEVERITY_INFO
+        return self._emit(self._mav.statustext_encode(severity, text[:50].encode("ascii", "replace")))
 
     def _battery_status(self, s: VehicleState) -> mav.MAVLink_message:
         """Bus voltage in cell 0 (cells unknown), above 65.534 V the rest in cell 1, as common.xml asks."""

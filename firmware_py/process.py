@@ -32,6 +32,7 @@ import can
 import numpy as np
 
 from firmware_py.can_frames import FirmwareFrames
+from firmware_py.driver_watch import DriverWatch
 from firmware_py.feedback_gate import FeedbackGate
 from firmware_py.firmware import FirmwareCore, WheelFeedbackSample
 from firmware_py.ground_link import GroundLink, gain_parameters
@@ -88,6 +89,7 @@ class FirmwareProcess:
             usable=self._usable() if self.neighbour_faults or args.restart else None,
             expected=self._expected if self.crashes.crashes or args.restart else None)
         self.stale_neighbour_ticks = 0  # ticks with a partner's state lost (stale or never received)
+        self.driver_watch = DriverWatch()
         self.compute = LatencyStats()
         self.neighbour_wait = LatencyStats()  # lockstep: waiting for and picking the neighbour states
         self.can_send = LatencyStats()
@@ -102,6 +104,19 @@ class FirmwareProcess:
         self._feedback_rx_ns = 0
         self.ready_token: object | None = None  # the start-up barrier's liveliness token, held while running
         self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
+
+    def _watch_drivers(self) -> None:
+        """Hold while the drivers report an over-current, and tell the ground station."""
+        change = self.driver_watch.update(self.frames.stats.driver_faults)
+        if change is None:
+            return
+        self.core.set_hold(change)
+        what = "an over-current: holding" if change else "no over-current: resuming"
+        print(f"robot {self.robot}: drivers report {what} at tick {self.ticks_done}", file=sys.stderr, flush=True)
+        if self.ground is not None:
+            self.ground.motor_fault = change
+            self.ground.announce("Motor driver over-current: holding" if change else "Motor driver fault cleared",
+                                 critical=change)
 
     # ----- injected crash and restart (hil.faults.CrashSchedule) -----
     def _checkpoint_path(self) -> Path:
@@ -299,6 +314,7 @@ class FirmwareProcess:
                 self._crash_now()
             if tick == 0:
                 self._publish(self.core.initial_state())
+            self._watch_drivers()
             t0 = monotonic_ns()
             neighbours = self._states_for(tick)
             feedback, feedback_dt_s = self.gate.take(tick, self.frames.feedback())
@@ -349,6 +365,7 @@ class FirmwareProcess:
                 continue
             sample_dt = None if last_sample is None else ((sample_tick - last_sample) & 0xFFFF_FFFF) * period * 1e-9
             last_sample = sample_tick
+            self._watch_drivers()
             neighbours = self._latest_states(tick)
             start = monotonic_ns()
             out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours,
@@ -387,6 +404,7 @@ class FirmwareProcess:
             "neighbours_given_up": sorted(self.neighbours.dead),
             "stale_neighbour_ticks": self.stale_neighbour_ticks,
             "held_feedback_ticks": self.gate.held_ticks,
+            "over_current_holds": self.driver_watch.episodes,
             "neighbour_faults": (None if self.neighbour_faults is None
                                  else dataclasses.asdict(self.neighbour_faults.stats)),
             "mavlink_us": self.mavlink_time.summary(),

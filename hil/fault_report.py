@@ -7,7 +7,8 @@ receiver). Detected: what the firmware and drivers saw of it, from their
 own counters (frames refused by reason: bad CRC or length, out of
 sequence at the firmware, commands refused by the drivers; ticks a firmware
 held its estimate for want of a complete feedback sample; ticks with a
-partner's state stale; neighbours given up; watchdog trips; restarts).
+partner's state stale; neighbours given up; watchdog trips; driver
+over-currents and the firmware's holds for them; restarts).
 The objectives during and after each fault are ``hil.metrics.fault_windows``.
 """
 
@@ -36,6 +37,8 @@ def detected(scenario: Scenario, inprocess: dict[str, Any], timing: dict[str, An
     if inprocess:
         can, neighbour, firmware = inprocess["can"], inprocess["neighbour"], inprocess["firmware"]
         drivers, restarts = inprocess["drivers"], inprocess["restarts"]
+        firmware = [{**f, "over_current_holds": h} for f, h in zip(firmware, inprocess["over_current_holds"],
+                                                                   strict=True)]
     else:
         plant = timing.get("plant") or {}
         robots = {r["robot"]: r for r in timing.get("robots") or []}
@@ -46,9 +49,11 @@ def detected(scenario: Scenario, inprocess: dict[str, Any], timing: dict[str, An
         firmware = [{"bad_frames": r.get("bad_frames", 0), "out_of_sequence_frames": r.get("out_of_sequence_frames", 0),
                      "stale_neighbour_ticks": r.get("stale_neighbour_ticks", 0),
                      "held_feedback_ticks": r.get("held_feedback_ticks", 0),
+                     "over_current_holds": r.get("over_current_holds", 0),
                      "neighbours_given_up": r.get("neighbours_given_up", [])} for r in per]
         drivers = [{"rejected_commands": (plant.get("rejected_commands") or [0] * n)[k],
-                    "watchdog_trips": (plant.get("watchdog_trips") or [0] * n)[k]} for k in range(n)]
+                    "watchdog_trips": (plant.get("watchdog_trips") or [0] * n)[k],
+                    "over_current_trips": (plant.get("over_current_trips") or [0] * n)[k]} for k in range(n)]
         restarts = timing.get("restarts") or [0] * n
     return {
         "can_per_bus": can,
@@ -65,6 +70,8 @@ def detected(scenario: Scenario, inprocess: dict[str, Any], timing: dict[str, An
         "held_feedback_ticks": [f.get("held_feedback_ticks", 0) for f in firmware],
         "neighbours_given_up": [f["neighbours_given_up"] for f in firmware],
         "watchdog_trips": [d["watchdog_trips"] for d in drivers],
+        "over_current_trips": [d.get("over_current_trips", 0) for d in drivers],
+        "over_current_holds": [f.get("over_current_holds", 0) for f in firmware],
         "restarts": list(restarts),
     }
 
@@ -94,7 +101,9 @@ def report_lines(faults: dict[str, Any]) -> list[str]:
                   f"commands refused by the drivers {refused['drivers_refused_commands']}; ticks holding the "
                   f"estimate for want of a complete feedback sample {d.get('held_feedback_ticks')}; ticks with a "
                   f"partner's state stale {d['stale_neighbour_ticks']}; neighbours given up "
-                  f"{d['neighbours_given_up']}; watchdog trips {d['watchdog_trips']}; restarts {d['restarts']}."]
+                  f"{d['neighbours_given_up']}; watchdog trips {d['watchdog_trips']}; driver over-currents "
+                  f"{d.get('over_current_trips')}, firmware holds for them {d.get('over_current_holds')}; "
+                  f"restarts {d['restarts']}."]
     windows = faults.get("windows") or []
     if windows:
         lines += ["", "| fault | window | (i) worst margin [m] | (ii) closest [m] | max e_l [m] | max e_phi [rad] "

@@ -28,6 +28,11 @@ faults to the same frames and states (the same ``truth.csv``, tested):
   exchange tick (pose estimate and encoder counts: a robot's non-volatile
   memory) and integrates the motion of the gap from the counts; its
   adaptive law starts again from zero.
+- Driver over-current (``driver_overcurrent``): :class:`DriverFaultSchedule`;
+  the plant sets the robot's drivers in over-current for the interval
+  (``DriverPair.set_over_current``: output off, the fault bit and state in
+  their status frames); the firmware holds while its drivers report it
+  (``firmware_py.driver_watch``) and says so over MAVLink.
 - Neighbour states (``neighbour_loss``, ``neighbour_delay``, ``partition``):
   :class:`NeighbourFaults`, one per receiving robot, decided by (seed,
   fault, receiver, sender, stamp). The transport still carries every state
@@ -191,6 +196,20 @@ class CrashSchedule:
     def publishes(self, robot: int, stamp_ns: int) -> bool:
         """Whether ``robot`` publishes a state stamped ``stamp_ns`` (not while it is down)."""
         return stamp_ns < 0 or not self.down(robot, stamp_ns // self.period_ns)
+
+
+class DriverFaultSchedule:
+    """The scenario's ``driver_overcurrent`` faults: which robots' drivers are in over-current at a tick."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        rate = scenario.control_rate_hz
+        self._windows = [(f.target, *f.ticks(rate)) for f in scenario.faults_of("driver_overcurrent")]
+
+    def __bool__(self) -> bool:
+        return bool(self._windows)
+
+    def over_current(self, robot: int, tick: int) -> bool:
+        return any(target == robot and first <= tick < end for target, first, end in self._windows)
 
 
 @dataclass

@@ -19,13 +19,14 @@ from typing import Any
 import numpy as np
 
 from firmware_py.can_frames import FirmwareFrames
+from firmware_py.driver_watch import DriverWatch
 from firmware_py.feedback_gate import FeedbackGate
 from firmware_py.firmware import FirmwareCore
-from hil.faults import CanFaults, NeighbourFaults
+from hil.faults import CanFaults, DriverFaultSchedule, NeighbourFaults
 from hil.fleet import build_plant, driver_config, firmware_config
 from hil.progress import Progress
 from hil.scenario import RIG_ONLY_FAULTS, Scenario, ScenarioError
-from plant.driver import DriverPair
+from plant.driver import STATUS_PERIOD_S, DriverPair
 from plant.simulator import truth_columns
 from protocols.can_codec import RobotCanCodec
 from protocols.neighbour import NeighbourState
@@ -114,6 +115,9 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
     can_faults = CanFaults.for_scenario(scenario)
     exchange = _FaultedExchange(scenario, published) if NeighbourFaults.for_robot(scenario, 0) else None
     gates = [FeedbackGate(core.config.period_s) for core in cores]  # as a lockstep firmware takes feedback
+    driver_faults = DriverFaultSchedule(scenario)
+    watches = [DriverWatch() for _ in range(n)]
+    status_every = max(1, round(STATUS_PERIOD_S / (scenario.period_ns * 1e-9)))  # the rig plant's driver status
     stale_ticks = [0] * n
     ticks, period_ns, every = scenario.ticks, scenario.period_ns, scenario.exchange_every
     truth = np.empty((ticks, 1 + 9 * n))
@@ -126,7 +130,7 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
         sample = plant.sense()
         counts, currents = sample.encoder_counts.tolist(), sample.currents_a.tolist()
         for k in range(n):
-            if can_faults is None and exchange is None:
+            if not scenario.faults:
                 for arb_id, data in drivers[k].feedback_frames(counts[k], currents[k]):
                     frames[k].accept(arb_id, data)
                 feedback = frames[k].feedback()
@@ -134,9 +138,16 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
                 out = cores[k].step(tick, t_s, feedback, published)
                 drivers[k].receive(*frames[k].voltage_frame(out.right_v, out.left_v), now_ns)
             else:
+                if driver_faults:
+                    drivers[k].set_over_current(driver_faults.over_current(k, tick))
                 sent = list(drivers[k].feedback_frames(counts[k], currents[k]))
+                if tick % status_every == 0:
+                    sent.extend(drivers[k].status_frames(now_ns))
                 for arb_id, data in (sent if can_faults is None else can_faults[k].to_firmware(tick, sent)):
                     gates[k].arrived(frames[k].accept(arb_id, data))
+                change = watches[k].update(frames[k].stats.driver_faults)
+                if change is not None:
+                    cores[k].set_hold(change)  # hold while the drivers report an over-current
                 neighbours = published if exchange is None else exchange.states_for(k, tick)
                 feedback, feedback_dt_s = gates[k].take(tick, frames[k].feedback())
                 out = cores[k].step(tick, t_s, feedback, neighbours, feedback_dt_s=feedback_dt_s)
@@ -172,8 +183,9 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
                           "stale_neighbour_ticks": stale_ticks[k], "held_feedback_ticks": gates[k].held_ticks,
                           "neighbours_given_up": []}
                          for k, f in enumerate(frames)],
-            "drivers": [{"rejected_commands": d.rejected_commands, "watchdog_trips": d.watchdog_trips}
-                        for d in drivers],
+            "drivers": [{"rejected_commands": d.rejected_commands, "watchdog_trips": d.watchdog_trips,
+                         "over_current_trips": d.over_current_trips} for d in drivers],
+            "over_current_holds": [w.episodes for w in watches],
             "restarts": [0] * n,
         }
     return record

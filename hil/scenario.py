@@ -268,7 +268,7 @@ _SECTIONS = ("[geometry]", "[robot]", "[uncertainty]", "[disturbance]", "[gains]
              "[baseline]", "[leader_path]", "[leader]", "[mavlink]", "[[followers]]", "[[faults]]")
 
 FAULT_KINDS = ("can_loss", "can_corrupt", "can_delay", "neighbour_loss", "neighbour_delay", "partition",
-               "crash")
+               "crash", "driver_overcurrent")
 """What a ``[[faults]]`` entry may inject (README, "Faults in a scenario")."""
 RIG_ONLY_FAULTS = frozenset({"crash"})
 """Fault kinds that need the rig's processes: an in-process run refuses them."""
@@ -288,8 +288,9 @@ _FAULT_KEYS: dict[str, tuple[dict[str, _Key], dict[str, Any]]] = {  # kind -> (i
     "neighbour_delay": ({"delay_s": _Key("s", 0.0, 5.0)}, {}),
     "partition": ({}, {}),
     "crash": ({"restart": _Key("", choices=RESTART_POLICIES)}, {"restart": "on-failure"}),
+    "driver_overcurrent": ({}, {}),
 }
-_FAULT_NEEDS_TARGET = frozenset({"partition", "crash"})
+_FAULT_NEEDS_TARGET = frozenset({"partition", "crash", "driver_overcurrent"})
 
 
 def check_seed(seed: object, what: str = "scenario key 'seed'") -> int:

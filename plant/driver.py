@@ -28,6 +28,8 @@ from protocols.can_codec import (
 
 Frame = tuple[int, bytes]
 
+STATUS_PERIOD_S = 0.02  # driver heartbeat at 50 Hz of simulated time (well inside the 50 ms watchdog)
+
 
 @dataclass(frozen=True, slots=True)
 class DriverConfig:
@@ -58,6 +60,8 @@ class DriverPair:
         self.watchdog_trips = 0
         self._bad_command_pending = False
         self._watchdog_active = False
+        self._over_current = False
+        self.over_current_trips = 0
 
     def receive(self, arbitration_id: int, data: bytes, now_ns: int) -> bool:
         """Take one frame from the bus; True if it was a valid voltage command."""
@@ -81,6 +85,13 @@ class DriverPair:
         self.rejected_commands = min(self.rejected_commands + 1, 0xFFFF)
         self._bad_command_pending = True
 
+    def set_over_current(self, active: bool) -> None:
+        """An over-current fault (injected: ``hil.faults``): while active the drivers are off (zero
+        volts) and say so in their status (fault bit, state fault); it clears when the cause does."""
+        if active and not self._over_current:
+            self.over_current_trips += 1
+        self._over_current = active
+
     def watchdog_expired(self, now_ns: int) -> bool:
         return self._last_valid_ns is None or now_ns - self._last_valid_ns > self._config.watchdog_timeout_ns
 
@@ -90,7 +101,7 @@ class DriverPair:
         if expired and self._last_valid_ns is not None and not self._watchdog_active:
             self.watchdog_trips += 1
         self._watchdog_active = expired and self._last_valid_ns is not None
-        if expired or not self._enabled:
+        if expired or not self._enabled or self._over_current:
             return 0.0, 0.0
         limit = self._config.bus_voltage_v
         right, left = self._command
@@ -115,7 +126,9 @@ class DriverPair:
         if self._bad_command_pending:
             faults |= DriverFault.BAD_COMMAND
             self._bad_command_pending = False
-        if faults & DriverFault.WATCHDOG_TIMEOUT:
+        if self._over_current:
+            faults |= DriverFault.OVER_CURRENT
+        if faults & (DriverFault.WATCHDOG_TIMEOUT | DriverFault.OVER_CURRENT):
             state = DriverState.FAULT
         elif self._enabled and self._last_valid_ns is not None:
             state = DriverState.RUNNING

@@ -26,19 +26,18 @@ import numpy as np
 from firmware_py.neighbour_link import PresenceWatcher, wait_ready
 from hil.canbus import open_bus, quiet_socketcand_client_logs, send_batch
 from hil.clock import monotonic_ns, sleep_until_ns
-from hil.faults import CanFaults, CrashSchedule
+from hil.faults import CanFaults, CrashSchedule, DriverFaultSchedule
 from hil.fleet import build_plant, driver_config
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.rundir import write_truth_csv
 from hil.scenario import load_scenario
 from hil.timing import LatencyStats
 from hil.zenoh_setup import open_client
-from plant.driver import DriverPair
+from plant.driver import STATUS_PERIOD_S, DriverPair
 from plant.simulator import truth_columns
 from protocols.can_codec import RobotCanCodec, Sync, wrap_uint32
 from protocols.neighbour import ready_key_all
 
-STATUS_PERIOD_S = 0.02  # driver heartbeat at 50 Hz of simulated time (well inside the 50 ms watchdog)
 PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
 
 
@@ -56,6 +55,7 @@ class PlantRig:
         self.buses = [open_bus(args.bus_config(k)) for k in range(n)]
         self.can_faults = CanFaults.for_scenario(scenario)  # None: no CAN fault in the scenario
         self.crashes = CrashSchedule(scenario)
+        self.driver_faults = DriverFaultSchedule(scenario)
         self.ready_watch: PresenceWatcher | None = None  # with injected crashes: who is ready, who left
         self._left: set[int] = set()  # robots whose ready token went away (a crashed firmware)
         self.rejoined: list[int] = []  # ticks at which a restarted firmware rejoined
@@ -88,6 +88,8 @@ class PlantRig:
         faults = self.can_faults
         for k, bus in enumerate(self.buses):
             driver = self.drivers[k]
+            if self.driver_faults:
+                driver.set_over_current(self.driver_faults.over_current(k, tick))
             frames = list(driver.feedback_frames(counts[k], currents[k]))
             if status_tick:
                 frames.extend(driver.status_frames(now_ns))
@@ -174,6 +176,7 @@ class PlantRig:
             "ticks": self.done, "wall_s": wall_s, "cpu_s": cpu_s, "mode": self.args.mode, "late_ticks": self.late_ticks,
             "missing_commands": self.missing,
             "watchdog_trips": [d.watchdog_trips for d in self.drivers],
+            "over_current_trips": [d.over_current_trips for d in self.drivers],
             "rejected_commands": [d.rejected_commands for d in self.drivers],
             "sync_to_command_us": [s.summary() for s in self.latency],
             "physics_us": self.physics.summary(), "can_send_us": self.can_send.summary(),

@@ -57,6 +57,12 @@ kind = "partition"
 target = 4
 start_s = 0.3
 duration_s = 0.6
+
+[[faults]]
+kind = "driver_overcurrent"
+target = 1
+start_s = 0.4
+duration_s = 0.2
 """
 
 
@@ -75,7 +81,7 @@ def _faulted(extra: str = FAULTS, duration_s: float = 1.2) -> Scenario:
 def test_faults_parse_and_are_written_back() -> None:
     s = _faulted()
     assert [f.kind for f in s.faults] == ["can_loss", "can_corrupt", "can_delay", "neighbour_delay",
-                                          "neighbour_loss", "partition"]
+                                          "neighbour_loss", "partition", "driver_overcurrent"]
     assert s.faults[0].target is None and s.faults[1].target == 1 and s.faults[2].jitter_s == 0.004
     assert parse_scenario(s.to_toml()) == s  # a run directory's scenario.toml reproduces the run
     assert "faults" not in load_scenario().to_toml()  # a fault-free scenario writes no [[faults]]
@@ -201,6 +207,7 @@ def test_summary_and_report_say_what_was_injected_and_detected(faulted_run: RunR
     assert detected["frames_refused"]["firmware_bad_crc_or_length"][1] > 0
     assert detected["frames_refused"]["drivers_refused_commands"][1] > 0
     assert detected["stale_neighbour_ticks"][4] > 0 and detected["restarts"] == [0] * 5
+    assert detected["over_current_trips"] == detected["over_current_holds"] == [0, 1, 0, 0, 0]
     partition = faults["windows"][5]  # during: 0.3-0.8 s
     assert partition["kind"] == "partition" and partition["during"]["ticks"] == round(0.5 * s.control_rate_hz)
     assert partition["during"]["i_pass"] and partition["during"]["ii_pass"]
@@ -236,6 +243,8 @@ def test_lockstep_rig_with_faults_matches_inprocess_bit_for_bit(tmp_path) -> Non
     assert plant["can_faults"][2]["delayed"]["to_driver"] == reference.faults["can"][2]["delayed"]["to_driver"]
     robot4 = json.loads((tmp_path / "timing" / "robot4.json").read_text())
     assert robot4["neighbour_faults"]["partitioned"] > 0 and robot4["stale_neighbour_ticks"] > 0
+    assert plant["over_current_trips"] == [0, 1, 0, 0, 0]  # and robot 1's firmware held, as in-process
+    assert json.loads((tmp_path / "timing" / "robot1.json").read_text())["over_current_holds"] == 1
 
 
 CRASH = '\n[[faults]]\nkind = "crash"\ntarget = 4\nstart_s = 0.3\nduration_s = 0.3\nrestart = "on-failure"\n'
@@ -313,3 +322,18 @@ def test_the_shipped_faults_scenario_compressed_keeps_i_and_ii_throughout_and_ii
     assert o["voltage"]["pass"]
     assert all(w["during"]["i_pass"] and w["during"]["ii_pass"] for w in result["fault_windows"])
     assert all(w["recovered_after_s"] is not None for w in result["fault_windows"])
+
+
+def test_driver_over_current_turns_the_drivers_off_and_the_firmware_holds_until_it_clears() -> None:
+    s = _faulted('\n[[faults]]\nkind = "driver_overcurrent"\ntarget = 2\nstart_s = 0.3\nduration_s = 0.3\n',
+                 duration_s=1.0)
+    from hil.metrics import TruthView
+
+    record = run_inprocess(s, progress=False)
+    view = TruthView.of(record.truth, s.robot_count)
+    clean = run_inprocess(s.with_overrides(faults=()), progress=False)
+    assert np.array_equal(record.truth[:150], clean.truth[:150])  # nothing before 0.3 s
+    assert np.all(view.u[150:300, 2] == 0.0)  # the drivers are off for the fault
+    assert np.all(view.u[320:, 2] != 0.0)  # and drive again once it cleared (the next status frame, 20 ms)
+    assert record.faults["drivers"][2]["over_current_trips"] == 1
+    assert record.faults["over_current_holds"] == [0, 0, 1, 0, 0]  # the firmware saw it once and held

@@ -360,3 +360,15 @@ def test_signing_accepts_signed_refuses_unsigned_and_wrong_key() -> None:
     received = v.stats.received
     v.receive(Gcs().pack(gcs.mav.heartbeat_encode(6, 8, 0, 0, 0)), 1.5)  # unsigned HEARTBEAT: allowed
     assert v.stats.received == received + 1 and v.take_actions() == []
+
+
+def test_a_motor_fault_is_reported_in_sys_status_and_by_statustext() -> None:
+    gs, vehicle = Gcs(), make_vehicle()
+    healthy = by_type(gs.parse(vehicle.telemetry(0.0, STATE)), "SYS_STATUS")[0]
+    motors = mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    assert healthy.onboard_control_sensors_health & motors
+    faulted = by_type(gs.parse(vehicle.telemetry(1.0, STATE._replace(motor_fault=True))), "SYS_STATUS")[0]
+    assert faulted.onboard_control_sensors_present & motors and not faulted.onboard_control_sensors_health & motors
+    (text,) = gs.parse([vehicle.status_text("Motor driver over-current: holding", critical=True)])
+    assert text.get_type() == "STATUSTEXT" and text.severity == mav.MAV_SEVERITY_CRITICAL
+    assert text.text == "Motor driver over-current: holding"
