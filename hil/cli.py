@@ -93,15 +93,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.mode == "inprocess":
         if kill is not None or args.can != "auto":
             raise UsageError("--kill-robot and --can need a rig mode (--mode lockstep or realtime)")
+        from hil.inprocess import check_inprocess, run_inprocess
+
+        check_inprocess(scenario)  # before anything is written
         _prepare_out(out, args.force)
-        from hil.inprocess import run_inprocess
 
         record, failure, written = run_inprocess(scenario, progress=not args.quiet), None, False
         interrupted = 0
     else:
-        from hil.launcher import RigError, RigSetupError, run_rig, use_kernel_can
+        from hil.launcher import RigError, RigSetupError, check_rig_faults, run_rig, use_kernel_can
 
         try:
+            check_rig_faults(scenario, args.mode)
             use_kernel_can(args.can, scenario.robot_count)
         except RigSetupError as exc:
             raise UsageError(str(exc)) from None

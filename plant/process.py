@@ -23,20 +23,21 @@ import time
 import can
 import numpy as np
 
-from firmware_py.neighbour_link import wait_ready
+from firmware_py.neighbour_link import PresenceWatcher, wait_ready
 from hil.canbus import open_bus, quiet_socketcand_client_logs, send_batch
 from hil.clock import monotonic_ns, sleep_until_ns
+from hil.faults import CanFaults, CrashSchedule, DriverFaultSchedule
 from hil.fleet import build_plant, driver_config
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.rundir import write_truth_csv
 from hil.scenario import load_scenario
 from hil.timing import LatencyStats
 from hil.zenoh_setup import open_client
-from plant.driver import DriverPair
+from plant.driver import STATUS_PERIOD_S, DriverPair
 from plant.simulator import truth_columns
 from protocols.can_codec import RobotCanCodec, Sync, wrap_uint32
+from protocols.neighbour import ready_key_all
 
-STATUS_PERIOD_S = 0.02  # driver heartbeat at 50 Hz of simulated time (well inside the 50 ms watchdog)
 PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
 
 
@@ -52,6 +53,12 @@ class PlantRig:
         self.drivers = [DriverPair(codec, driver_config(scenario)) for _ in range(n)]
         quiet_socketcand_client_logs()
         self.buses = [open_bus(args.bus_config(k)) for k in range(n)]
+        self.can_faults = CanFaults.for_scenario(scenario)  # None: no CAN fault in the scenario
+        self.crashes = CrashSchedule(scenario)
+        self.driver_faults = DriverFaultSchedule(scenario)
+        self.ready_watch: PresenceWatcher | None = None  # with injected crashes: who is ready, who left
+        self._left: set[int] = set()  # robots whose ready token went away (a crashed firmware)
+        self.rejoined: list[int] = []  # ticks at which a restarted firmware rejoined
         self.cmd_id = codec.ids.motor_voltage_cmd
         self.period_ns = scenario.period_ns
         self.status_every = max(1, round(STATUS_PERIOD_S / (self.period_ns * 1e-9)))
@@ -78,11 +85,17 @@ class PlantRig:
         counts, currents = sample.encoder_counts.tolist(), sample.currents_a.tolist()
         sync = _msg(*self.codec.encode(Sync(wrap_uint32(tick), wrap_uint32(now_ns // 1000))))
         status_tick = tick % self.status_every == 0
+        faults = self.can_faults
         for k, bus in enumerate(self.buses):
             driver = self.drivers[k]
-            batch = [_msg(arb, data) for arb, data in driver.feedback_frames(counts[k], currents[k])]
+            if self.driver_faults:
+                driver.set_over_current(self.driver_faults.over_current(k, tick))
+            frames = list(driver.feedback_frames(counts[k], currents[k]))
             if status_tick:
-                batch.extend(_msg(arb, data) for arb, data in driver.status_frames(now_ns))
+                frames.extend(driver.status_frames(now_ns))
+            if faults is not None:
+                frames = faults[k].to_firmware(tick, frames)  # SYNC is exempt (hil.faults)
+            batch = [_msg(arb, data) for arb, data in frames]
             batch.append(sync)
             send_batch(bus, batch)
             self.sent_ns[k] = monotonic_ns()
@@ -93,21 +106,55 @@ class PlantRig:
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
         for k, bus in enumerate(self.buses):
-            if _await_command(bus, self.drivers[k], self.cmd_id, now_ns, timeout_s if self.alive[k] else 0.0):
+            down = self.crashes.down(k, tick)  # an injected crash: no command is coming, nothing to wait for
+            command = _await_command(bus, self.cmd_id, timeout_s if self.alive[k] and not down else 0.0)
+            if self.can_faults is not None:
+                for frame in self.can_faults[k].to_driver(tick, [] if command is None else [command]):
+                    self.drivers[k].receive(*frame, now_ns)
+            elif command is not None:
+                self.drivers[k].receive(*command, now_ns)  # a refused one is counted there
+            if command is not None:
                 self.latency[k].add(monotonic_ns() - self.sent_ns[k])
                 continue
             self.missing[k] += 1
-            if self.alive[k]:
+            if self.alive[k] and not down:
                 self.alive[k] = False
                 print(f"plant: no voltage command from robot {k} at tick {tick}; its driver watchdog "
                       "takes over", file=sys.stderr, flush=True)
         self.command_wait.add(monotonic_ns() - t0)
 
+    def await_restarts(self, tick: int, timeout_s: float) -> None:
+        """Lockstep, injected crashes: at a restart tick, wait for the restarted firmware's ready token
+        (a new one: the crashed process's went away) before this tick's frames, so it rejoins here."""
+        if self.ready_watch is None:
+            return
+        for k, crash in self.crashes.crashes.items():
+            if crash.restart_tick != tick:
+                continue
+            deadline = time.monotonic() + timeout_s
+            while True:
+                _appeared, gone = self.ready_watch.poll()
+                self._left |= gone
+                if k in self._left and k in self.ready_watch.alive():
+                    self._left.discard(k)
+                    self.rejoined.append(tick)
+                    break
+                if time.monotonic() > deadline or StopRequest.requested:
+                    print(f"plant: robot {k} not back by tick {tick}; its driver watchdog keeps it stopped",
+                          file=sys.stderr, flush=True)
+                    self.alive[k] = False
+                    break
+                time.sleep(0.01)
+
     def drain_commands(self, tick: int) -> None:
         """Real time: take whatever commands arrived since the last tick."""
         now_ns = tick * self.period_ns
         for k, bus in enumerate(self.buses):
-            if not _drain_commands(bus, self.drivers[k], self.cmd_id, now_ns):
+            commands = _drain_commands(bus, self.cmd_id)
+            if self.can_faults is not None:
+                commands = self.can_faults[k].to_driver(tick, commands)
+            valid = [self.drivers[k].receive(*frame, now_ns) for frame in commands]
+            if not any(valid):
                 self.missing[k] += 1
 
     def integrate(self, tick: int) -> None:
@@ -129,13 +176,18 @@ class PlantRig:
             "ticks": self.done, "wall_s": wall_s, "cpu_s": cpu_s, "mode": self.args.mode, "late_ticks": self.late_ticks,
             "missing_commands": self.missing,
             "watchdog_trips": [d.watchdog_trips for d in self.drivers],
+            "over_current_trips": [d.over_current_trips for d in self.drivers],
             "rejected_commands": [d.rejected_commands for d in self.drivers],
             "sync_to_command_us": [s.summary() for s in self.latency],
             "physics_us": self.physics.summary(), "can_send_us": self.can_send.summary(),
             "command_wait_us": self.command_wait.summary(),
+            "can_faults": None if self.can_faults is None else [f.stats.as_dict() for f in self.can_faults],
+            "rejoined_at_ticks": self.rejoined,
         }, indent=2) + "\n")
 
     def close(self) -> None:
+        if self.ready_watch is not None:
+            self.ready_watch.close()
         for bus in self.buses:
             bus.shutdown()
 
@@ -147,6 +199,8 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
     start_wall, start_cpu = time.monotonic(), time.process_time()
     try:
         try:
+            if rig.crashes.crashes and args.mode == "lockstep":
+                rig.ready_watch = PresenceWatcher(session, ready_key_all())
             wait_ready(session, list(range(rig.n)), args.ready_timeout_s)
         except TimeoutError as exc:
             print(f"plant: {exc}", file=sys.stderr)
@@ -158,6 +212,7 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
             if StopRequest.requested:
                 break
             if args.mode == "lockstep":
+                rig.await_restarts(tick, args.ready_timeout_s)
                 rig.send_feedback(tick)
                 rig.await_commands(tick, command_timeout_s)
                 rig.integrate(tick)
@@ -208,25 +263,24 @@ def _msg(arbitration_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 
 
-def _await_command(bus: can.BusABC, drivers: DriverPair, cmd_id: int, now_ns: int, timeout_s: float) -> bool:
-    """Lockstep: read until this robot's voltage command of the tick arrives, or time out."""
+def _await_command(bus: can.BusABC, cmd_id: int, timeout_s: float) -> tuple[int, bytes] | None:
+    """Lockstep: read until this robot's voltage command of the tick arrives (returned), or time out."""
     deadline = time.monotonic() + timeout_s
     while True:
         msg = bus.recv(timeout=max(deadline - time.monotonic(), 0.0))
         if msg is None:
-            return False
+            return None
         if msg.arbitration_id == cmd_id:
-            drivers.receive(msg.arbitration_id, bytes(msg.data), now_ns)  # a refused one is counted there
-            return True
+            return msg.arbitration_id, bytes(msg.data)
 
 
-def _drain_commands(bus: can.BusABC, drivers: DriverPair, cmd_id: int, now_ns: int) -> bool:
-    """Real time: take every command that arrived since the last tick; the last valid one counts."""
-    got = False
+def _drain_commands(bus: can.BusABC, cmd_id: int) -> list[tuple[int, bytes]]:
+    """Real time: every command that arrived since the last tick, in order (the drivers take the last valid one)."""
+    commands = []
     while (msg := bus.recv(timeout=0.0)) is not None:
         if msg.arbitration_id == cmd_id:
-            got = drivers.receive(msg.arbitration_id, bytes(msg.data), now_ns) or got
-    return got
+            commands.append((msg.arbitration_id, bytes(msg.data)))
+    return commands
 
 
 def main(argv: list[str] | None = None) -> int:
