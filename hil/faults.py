@@ -25,9 +25,9 @@ faults to the same frames and states (the same ``truth.csv``, tested):
   command (its driver's watchdog zeroes the voltage) and no other firmware
   waits for its states; they go stale and the law treats it as lost. The
   restarted firmware resumes from the checkpoint it wrote at its last
-  exchange tick (pose estimate and encoder counts: a robot's non-volatile
-  memory) and integrates the motion of the gap from the counts; its
-  adaptive law starts again from zero.
+  exchange tick (pose estimate, encoder counts and the adaptive law's
+  weights: a robot's non-volatile memory) and integrates the motion of the
+  gap from the counts.
 - Driver over-current (``driver_overcurrent``): :class:`DriverFaultSchedule`;
   the plant sets the robot's drivers in over-current for the interval
   (``DriverPair.set_over_current``: output off, the fault bit and state in
