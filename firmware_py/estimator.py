@@ -41,6 +41,10 @@ class WheelOdometry:
     speed_filter_s : float
         Time constant of the first-order filter on count-difference speeds
         [s]; 0 uses the raw difference.
+    initial_counts : tuple of int, optional
+        ``(right, left)`` counts at ``initial_pose`` (a restart from a
+        checkpoint): the first update integrates from them. None: the first
+        update's counts are the reference.
     """
 
     def __init__(
@@ -49,6 +53,7 @@ class WheelOdometry:
         counts_per_wheel_rev: float,
         initial_pose: tuple[float, float, float],
         speed_filter_s: float,
+        initial_counts: tuple[int, int] | None = None,
     ) -> None:
         if not counts_per_wheel_rev > 0:
             raise ValueError("counts_per_wheel_rev must be positive")
@@ -60,7 +65,7 @@ class WheelOdometry:
         self._x, self._y, self._theta = (float(v) for v in initial_pose)
         self._v_right = 0.0
         self._v_left = 0.0
-        self._last_counts: tuple[int, int] | None = None
+        self._last_counts: tuple[int, int] | None = initial_counts
 
     def update_sample(self, feedback: WheelFeedbackSample, dt_s: float) -> OdometryEstimate:
         """Advance the estimate with one tick's feedback (its counts), ``dt_s`` after the last."""
@@ -117,12 +122,13 @@ class TachometerOdometry(WheelOdometry):
         counts_per_wheel_rev: float,
         initial_pose: tuple[float, float, float],
         speed_filter_s: float,
+        initial_counts: tuple[int, int] | None = None,
     ) -> None:
-        super().__init__(geometry, counts_per_wheel_rev, initial_pose, speed_filter_s)
-        self._steps = (0, 0)  # unwrapped tachometer counts
-        self._angle = (0.0, 0.0)  # wheel angles [rad] since the first sample
+        super().__init__(geometry, counts_per_wheel_rev, initial_pose, speed_filter_s, initial_counts)
+        self._steps = (0, 0)  # unwrapped tachometer counts since the reference
+        self._angle = (0.0, 0.0)  # wheel angles [rad] since the reference
         self._speed = (0.0, 0.0)  # last measured speeds [rad/s]
-        self._started = False
+        self._started = initial_counts is not None  # a restart: its checkpoint's counts are the reference
 
     def update_sample(self, feedback: WheelFeedbackSample, dt_s: float) -> OdometryEstimate:
         """Advance the estimate with one tick's tachometer counts and measured speeds."""

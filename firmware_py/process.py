@@ -21,12 +21,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
 
+from firmware_py.driver_watch import DriverWatch
+from firmware_py.feedback_gate import FeedbackGate
 from firmware_py.firmware import FirmwareCore, WheelFeedbackSample
 from firmware_py.ground_link import GroundLink, gain_parameters
 from firmware_py.mavlink_port import UdpMavlinkPort
@@ -36,6 +42,7 @@ from firmware_py.neighbour_table import NeighbourTable
 from hil.canbus import open_bus, quiet_socketcand_client_logs
 from hil.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns
 from hil.driver_profiles import driver_profile
+from hil.faults import CRASH_EXIT_CODE, CrashSchedule, NeighbourFaults
 from hil.fleet import firmware_config
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.scenario import GAIN_KEYS, load_scenario
@@ -58,7 +65,14 @@ class FirmwareProcess:
         self.robot = args.robot
         self.scenario = load_scenario(args.scenario)
         self.config = firmware_config(self.scenario, self.robot)
-        self.core = FirmwareCore(self.config)
+        self.crashes = CrashSchedule(self.scenario)
+        self.crash = self.crashes.of(self.robot)
+        self.joined_ns = -self.config.period_ns  # the first stamp this life may use (later after a restart)
+        self.resumed_from: dict[str, Any] | None = None  # the checkpoint a restarted firmware resumed from
+        self.core = self._restarted_core() if args.restart else FirmwareCore(self.config)
+        self.gate = FeedbackGate(self.config.period_s) if self.resumed_from is None else FeedbackGate(
+            self.config.period_s, int(self.resumed_from["tick"]),
+            WheelFeedbackSample(*self.resumed_from["counts"], 0.0, 0.0))  # lockstep: complete feedback only
         profile = driver_profile(self.scenario)  # the drivers' protocol: frame ids, codec, frame handling
         self.codec = profile.codec()
         self.frames = profile.firmware_frames(self.codec)
@@ -68,7 +82,15 @@ class FirmwareProcess:
         self.link = NeighbourLink(self.session, self.robot, reliable=args.mode == "lockstep",
                                   cell_size_m=self.scenario.bounds.l_max_m)
         self.presence = PresenceWatcher(self.session)
-        self.neighbours = NeighbourTable(self.config.peer_ids, self.scenario.bounds.l_max_m)
+        # Injected neighbour faults (hil.faults) filter what a pick may use; the link still carries every state.
+        self.neighbour_faults = NeighbourFaults.for_robot(self.scenario, self.robot)
+        self.neighbours = NeighbourTable(
+            self.config.peer_ids, self.scenario.bounds.l_max_m,
+            history=NeighbourFaults.history_needed(self.scenario) if self.neighbour_faults else 0,
+            usable=self._usable() if self.neighbour_faults or args.restart else None,
+            expected=self._expected if self.crashes.crashes or args.restart else None)
+        self.stale_neighbour_ticks = 0  # ticks with a partner's state lost (stale or never received)
+        self.driver_watch = DriverWatch()
         self.compute = LatencyStats()
         self.neighbour_wait = LatencyStats()  # lockstep: waiting for and picking the neighbour states
         self.can_send = LatencyStats()
@@ -83,6 +105,77 @@ class FirmwareProcess:
         self._feedback_rx_ns = 0
         self.ready_token: object | None = None  # the start-up barrier's liveliness token, held while running
         self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
+
+    def _watch_drivers(self) -> None:
+        """Hold while the drivers report an over-current, and tell the ground station."""
+        change = self.driver_watch.update(self.frames.stats.driver_faults)
+        if change is None:
+            return
+        self.core.set_hold(change)
+        what = "an over-current: holding" if change else "no over-current: resuming"
+        print(f"robot {self.robot}: drivers report {what} at tick {self.ticks_done}", file=sys.stderr, flush=True)
+        if self.ground is not None:
+            self.ground.motor_fault = change
+            self.ground.announce("Motor driver over-current: holding" if change else "Motor driver fault cleared",
+                                 critical=change)
+
+    # ----- injected crash and restart (hil.faults.CrashSchedule) -----
+    def _checkpoint_path(self) -> Path:
+        return self.args.run_dir / "state" / f"robot{self.robot}.json"
+
+    def _restarted_core(self) -> FirmwareCore:
+        """A firmware restarted after a crash: pose and encoder counts from its checkpoint, the law
+        built from the fleet's start states (known from the configuration, as on the first start)."""
+        checkpoint = json.loads(self._checkpoint_path().read_text())
+        self.resumed_from = checkpoint
+        pose, counts = checkpoint["pose"], checkpoint["counts"]
+        self.config = dataclasses.replace(self.config, initial_pose=(pose[0], pose[1], pose[2]),
+                                          initial_counts=(counts[0], counts[1]))
+        core = FirmwareCore(self.config)
+        start = {j: FirmwareCore(firmware_config(self.scenario, j)).initial_state()
+                 for j in range(self.scenario.robot_count)}
+        core.build_controller(start)
+        levels = getattr(core.controller, "levels", None)  # the paper's law: its adaptive weights
+        if levels is not None and checkpoint.get("weights") is not None:
+            levels.weights[:] = np.array(checkpoint["weights"])
+        return core
+
+    def _write_checkpoint(self, tick: int, feedback: WheelFeedbackSample) -> None:
+        """What a robot keeps in non-volatile memory: its pose estimate after ``tick``, the counts it used
+        and the adaptive law's weights (learnt over the run: a law that starts them again from zero
+        beside a fleet in motion saturated its wheels for the rest of a 60 s run)."""
+        est = self.core.own.estimate
+        levels = getattr(self.core.controller, "levels", None)
+        path = self._checkpoint_path()
+        path.parent.mkdir(exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"tick": tick, "pose": [est.x_m, est.y_m, est.theta_rad],
+                                   "counts": [feedback.counts_right, feedback.counts_left],
+                                   "weights": None if levels is None else levels.weights.tolist()}))
+        os.replace(tmp, path)
+
+    def _crash_now(self) -> None:
+        """The injected crash: a hard fault (no clean-up, no goodbye on any bus); what this life
+        counted goes to timing/robot<k>_crashed.json for the record."""
+        print(f"robot {self.robot}: injected crash at tick {self.ticks_done}", file=sys.stderr, flush=True)
+        try:
+            self.write_timing(suffix="_crashed")
+        finally:
+            os._exit(CRASH_EXIT_CODE)
+
+    def _usable(self) -> Callable[[int, int, int], bool]:
+        faults = self.neighbour_faults
+
+        def usable(j: int, stamp_ns: int, required_ns: int) -> bool:
+            # A restarted firmware uses no state older than its new life (what it heard before
+            # its first tick depends on when it subscribed).
+            return stamp_ns >= self.joined_ns and (faults is None or faults.usable(j, stamp_ns, required_ns))
+        return usable
+
+    def _expected(self, j: int, required_ns: int) -> bool:
+        """Lockstep: whether to wait for robot j's state stamped ``required_ns`` (a crashed robot
+        publishes none while down; a restarted firmware waits for none from before its new life)."""
+        return required_ns >= self.joined_ns and self.crashes.publishes(j, required_ns)
 
     def _ground_link(self, args: RigArgs) -> GroundLink | None:
         settings = self.scenario.mavlink
@@ -127,6 +220,8 @@ class FirmwareProcess:
     def _note_departures(self) -> None:
         _appeared, gone = self.presence.poll()
         for j in gone:
+            if self.crashes.of(j) is not None:
+                continue  # an injected crash: the schedule, not the token, says when it is back
             if j in self.neighbours.peers and j not in self.neighbours.dead:
                 self.neighbours.dead.add(j)
                 print(f"robot {self.robot}: neighbour {j} left (liveliness lost)", file=sys.stderr, flush=True)
@@ -141,7 +236,7 @@ class FirmwareProcess:
             return table.pick(required)
         give_up = time.monotonic() + NEIGHBOUR_WAIT_S
         while True:
-            table.store(self.link.poll())
+            table.store(self._received(self.link.poll()))
             self._note_departures()
             missing = table.missing(required)
             if not missing:
@@ -151,12 +246,19 @@ class FirmwareProcess:
                       file=sys.stderr, flush=True)
                 table.dead.update(missing)
                 break
-            table.store(self.link.wait(0.2))
+            table.store(self._received(self.link.wait(0.2)))
         return table.pick(required)
 
-    def _latest_states(self) -> dict[int, NeighbourState]:
-        self.neighbours.store(self.link.poll())
-        return self.neighbours.latest()
+    def _received(self, states: list[NeighbourState]) -> list[NeighbourState]:
+        """Count, with injected neighbour faults, what this robot's receive path will hide or delay."""
+        if self.neighbour_faults is not None:
+            for s in states:
+                self.neighbour_faults.count(s.robot_id, s.stamp_ns)
+        return states
+
+    def _latest_states(self, tick: int) -> dict[int, NeighbourState]:
+        self.neighbours.store(self._received(self.link.poll()))
+        return self.neighbours.latest(tick * self.config.period_ns)
 
     def _take_frames(self, timeout_s: float) -> Sync | None:
         """Lockstep: read frames until a SYNC arrives (returned) or the bus is quiet for ``timeout_s``."""
@@ -165,6 +267,7 @@ class FirmwareProcess:
             decoded = self.frames.accept(msg.arbitration_id, bytes(msg.data))
             if isinstance(decoded, Sync):
                 return decoded
+            self.gate.arrived(decoded)
             if self.frames.is_feedback(decoded):
                 self._feedback_rx_ns = monotonic_ns()
             msg = self.bus.recv(timeout=timeout_s)
@@ -199,23 +302,36 @@ class FirmwareProcess:
                     return
                 continue
             idle_since, idle_limit_s = time.monotonic(), running_limit_s
+            if self.resumed_from is not None and expected == 0:  # restarted: this life starts at this SYNC
+                assert self.crash is not None and self.crash.restart_tick is not None
+                if sync.tick < self.crash.restart_tick:
+                    continue  # a tick of the gap (the plant runs on without us): not ours to compute
+                expected = sync.tick
+                self.joined_ns = expected * self.config.period_ns
             tick = expected  # SYNC carries the tick mod 2^32: keep the full count here
             if sync.tick != tick & 0xFFFF_FFFF:
                 print(f"robot {self.robot}: SYNC({sync.tick}) while expecting {tick}", file=sys.stderr)
+            if self.crash is not None and tick == self.crash.tick and not self.args.restart:
+                self._crash_now()
             if tick == 0:
                 self._publish(self.core.initial_state())
+            self._watch_drivers()
             t0 = monotonic_ns()
             neighbours = self._states_for(tick)
-            feedback = self.frames.feedback() or WheelFeedbackSample(0, 0, 0.0, 0.0)
+            feedback, feedback_dt_s = self.gate.take(tick, self.frames.feedback())
             t1 = monotonic_ns()
-            out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours)
+            out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours,
+                                 feedback_dt_s=feedback_dt_s)
             t2 = monotonic_ns()
+            self.stale_neighbour_ticks += bool(self.core.lost_neighbours)
             self._send(out.right_v, out.left_v)
             self.neighbour_wait.add(t1 - t0)
             self.compute.add(t2 - t1)
             self.can_send.add(monotonic_ns() - t2)
             if tick % every == 0:
                 self._publish(self.core.published_state())
+                if self.crash is not None and not self.args.restart:
+                    self._write_checkpoint(tick, feedback)
             self._service_ground(self.config.tick_time_s(tick))
             expected += 1
             self.ticks_done = expected
@@ -250,12 +366,14 @@ class FirmwareProcess:
                 continue
             sample_dt = None if last_sample is None else ((sample_tick - last_sample) & 0xFFFF_FFFF) * period * 1e-9
             last_sample = sample_tick
-            neighbours = self._latest_states()
+            self._watch_drivers()
+            neighbours = self._latest_states(tick)
             start = monotonic_ns()
             out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours,
                                  dt_s=(tick - last_tick) * period * 1e-9 if last_tick >= 0 else None,
                                  feedback_dt_s=sample_dt)
             self.compute.add(monotonic_ns() - start)
+            self.stale_neighbour_ticks += bool(self.core.lost_neighbours)
             self._send(out.right_v, out.left_v)
             if tick // every != last_tick // every or last_tick < 0:
                 self._publish(self.core.published_state())
@@ -264,12 +382,13 @@ class FirmwareProcess:
             self.ticks_done = tick + 1
         self.overruns, self.skipped = loop.overruns, loop.skipped
 
-    def write_timing(self) -> None:
+    def write_timing(self, suffix: str = "") -> None:
         out = self.args.run_dir / "timing"
         out.mkdir(parents=True, exist_ok=True)
         stats = self.frames.stats
-        (out / f"robot{self.robot}.json").write_text(json.dumps({
+        (out / f"robot{self.robot}{suffix}.json").write_text(json.dumps({
             "robot": self.robot, "mode": self.args.mode, "ticks": self.ticks_done, "cpu_s": self.loop_cpu_s,
+            "restarted_at_tick": None if self.resumed_from is None else self.joined_ns // self.config.period_ns,
             "overruns": self.overruns, "skipped_cycles": self.skipped, "stale_feedback_cycles": self.stale_cycles,
             "wake_lateness_us": self.wake_lateness.summary(),
             "compute_us": self.compute.summary(),
@@ -284,6 +403,11 @@ class FirmwareProcess:
             "non_finite_outputs": self.core.non_finite_outputs,
             "output_digest": self.core.output_digest,
             "neighbours_given_up": sorted(self.neighbours.dead),
+            "stale_neighbour_ticks": self.stale_neighbour_ticks,
+            "held_feedback_ticks": self.gate.held_ticks,
+            "over_current_holds": self.driver_watch.episodes,
+            "neighbour_faults": (None if self.neighbour_faults is None
+                                 else dataclasses.asdict(self.neighbour_faults.stats)),
             "mavlink_us": self.mavlink_time.summary(),
             "mavlink": None if self.ground is None else {
                 "system_id": self.robot + 1, "stats": dataclasses.asdict(self.ground.vehicle.stats),
@@ -292,7 +416,7 @@ class FirmwareProcess:
             "gains": dataclasses.asdict(self.core.config.gains),
         }, indent=2) + "\n")
         # The samples behind the summaries (timing.png plots their distributions) [ns].
-        np.savez_compressed(out / f"robot{self.robot}_samples.npz", compute=self.compute.samples(),
+        np.savez_compressed(out / f"robot{self.robot}{suffix}_samples.npz", compute=self.compute.samples(),
                             feedback_to_voltage=self.feedback_to_voltage.samples(),
                             wake_lateness=self.wake_lateness.samples())
 

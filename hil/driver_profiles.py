@@ -8,7 +8,8 @@ and uses only this interface, so the protocol is one seam:
 - ``codec()``: the bus's codec (``decode``, ``encode``, ``is_extended``, ``database``
   for candump and MCAP decoding), compiled from the profile's DBC;
 - ``plant_drivers(codec)``: one robot's emulated drivers for the plant
-  (``receive``, ``output``, ``tick_frames``, ``watchdog_trips``, ``rejected_commands``);
+  (``receive``, ``output``, ``tick_frames``, ``set_over_current`` (an injected fault),
+  ``watchdog_trips``, ``rejected_commands``, ``over_current_trips``);
 - ``command_ids(codec)``: the frames a firmware sends each period (lockstep waits for all);
 - ``firmware_frames(codec)``: the firmware's frame handler (``accept``, ``feedback``,
   ``synced_sample``, ``command_frames``, ``is_feedback``, ``stats``);
@@ -29,14 +30,12 @@ from typing import Any
 from firmware_py.can_frames import FirmwareFrames
 from firmware_py.vesc_frames import VescFirmwareFrames
 from hil.scenario import Scenario
-from plant.driver import DriverConfig, DriverPair
+from plant.driver import STATUS_PERIOD_S, DriverConfig, DriverPair
 from plant.vesc import VescConfig, VescPair
 from protocols.can_codec import RobotCanCodec
 from protocols.vesc_codec import VescCanCodec
 
 Frame = tuple[int, bytes]
-
-REFERENCE_STATUS_PERIOD_S = 0.02  # reference driver heartbeat at 50 Hz of simulated time (50 ms watchdog)
 
 
 class ReferenceDrivers:
@@ -53,6 +52,9 @@ class ReferenceDrivers:
     def output(self, now_ns: int) -> tuple[float, float]:
         return self.pair.output(now_ns)
 
+    def set_over_current(self, active: bool) -> None:
+        self.pair.set_over_current(active)
+
     def tick_frames(self, tick: int, now_ns: int, counts: list[int], currents_a: list[float],
                     speeds_rad_s: list[float]) -> list[Frame]:
         frames = list(self.pair.feedback_frames(counts, currents_a))
@@ -67,6 +69,10 @@ class ReferenceDrivers:
     @property
     def rejected_commands(self) -> int:
         return self.pair.rejected_commands
+
+    @property
+    def over_current_trips(self) -> int:
+        return self.pair.over_current_trips
 
 
 class DriverProfile(abc.ABC):
@@ -121,7 +127,7 @@ class ReferenceProfile(DriverProfile):
 
     def plant_drivers(self, codec: RobotCanCodec) -> ReferenceDrivers:
         s = self.scenario
-        status_every = max(1, round(REFERENCE_STATUS_PERIOD_S / (s.period_ns * 1e-9)))
+        status_every = max(1, round(STATUS_PERIOD_S / (s.period_ns * 1e-9)))
         return ReferenceDrivers(codec, DriverConfig(bus_voltage_v=s.nominal.bus_voltage_v), status_every)
 
     def command_ids(self, codec: RobotCanCodec) -> frozenset[int]:

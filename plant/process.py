@@ -22,15 +22,15 @@ import json
 import os
 import sys
 import time
-from typing import Any
 
 import can
 import numpy as np
 
-from firmware_py.neighbour_link import wait_ready
+from firmware_py.neighbour_link import PresenceWatcher, wait_ready
 from hil.canbus import open_bus, quiet_socketcand_client_logs, send_batch
 from hil.clock import monotonic_ns, sleep_until_ns
 from hil.driver_profiles import driver_profile
+from hil.faults import CanFaults, CrashSchedule, DriverFaultSchedule
 from hil.fleet import build_plant
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.rundir import write_truth_csv
@@ -39,6 +39,7 @@ from hil.timing import LatencyStats
 from hil.zenoh_setup import open_client
 from plant.simulator import truth_columns
 from protocols.can_codec import Sync, wrap_uint32
+from protocols.neighbour import ready_key_all
 
 PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
 
@@ -56,6 +57,12 @@ class PlantRig:
         self.drivers = [profile.plant_drivers(codec) for _ in range(n)]
         quiet_socketcand_client_logs()
         self.buses = [open_bus(args.bus_config(k)) for k in range(n)]
+        self.can_faults = CanFaults.for_scenario(scenario)  # None: no CAN fault in the scenario
+        self.crashes = CrashSchedule(scenario)
+        self.driver_faults = DriverFaultSchedule(scenario)
+        self.ready_watch: PresenceWatcher | None = None  # with injected crashes: who is ready, who left
+        self._left: set[int] = set()  # robots whose ready token went away (a crashed firmware)
+        self.rejoined: list[int] = []  # ticks at which a restarted firmware rejoined
         self.cmd_ids = profile.command_ids(codec)
         self.period_ns = scenario.period_ns
         self.truth = np.empty((scenario.ticks, 1 + 9 * n))
@@ -82,9 +89,15 @@ class PlantRig:
         speeds = sample.wheel_speeds_rad_s.tolist()
         extended = self.codec.is_extended
         sync = _msg(*self.codec.encode(Sync(wrap_uint32(tick), wrap_uint32(now_ns // 1000))))
+        faults = self.can_faults
         for k, bus in enumerate(self.buses):
-            batch = [_msg(arb, data, extended(arb))
-                     for arb, data in self.drivers[k].tick_frames(tick, now_ns, counts[k], currents[k], speeds[k])]
+            driver = self.drivers[k]
+            if self.driver_faults:
+                driver.set_over_current(self.driver_faults.over_current(k, tick))
+            frames = driver.tick_frames(tick, now_ns, counts[k], currents[k], speeds[k])
+            if faults is not None:
+                frames = faults[k].to_firmware(tick, frames)  # SYNC is exempt (hil.faults)
+            batch = [_msg(arb, data, extended(arb)) for arb, data in frames]
             batch.append(sync)
             send_batch(bus, batch)
             self.sent_ns[k] = monotonic_ns()
@@ -95,21 +108,53 @@ class PlantRig:
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
         for k, bus in enumerate(self.buses):
-            if _await_command(bus, self.drivers[k], self.cmd_ids, now_ns, timeout_s if self.alive[k] else 0.0):
+            down = self.crashes.down(k, tick)  # an injected crash: no command is coming, nothing to wait for
+            received = _await_command(bus, self.cmd_ids, timeout_s if self.alive[k] and not down else 0.0)
+            commands = received if self.can_faults is None else self.can_faults[k].to_driver(tick, received)
+            for frame in commands:
+                self.drivers[k].receive(*frame, now_ns)  # a refused one is counted there
+            if received:
                 self.latency[k].add(monotonic_ns() - self.sent_ns[k])
                 continue
             self.missing[k] += 1
-            if self.alive[k]:
+            if self.alive[k] and not down:
                 self.alive[k] = False
                 print(f"plant: no voltage command from robot {k} at tick {tick}; its driver watchdog "
                       "takes over", file=sys.stderr, flush=True)
         self.command_wait.add(monotonic_ns() - t0)
 
+    def await_restarts(self, tick: int, timeout_s: float) -> None:
+        """Lockstep, injected crashes: at a restart tick, wait for the restarted firmware's ready token
+        (a new one: the crashed process's went away) before this tick's frames, so it rejoins here."""
+        if self.ready_watch is None:
+            return
+        for k, crash in self.crashes.crashes.items():
+            if crash.restart_tick != tick:
+                continue
+            deadline = time.monotonic() + timeout_s
+            while True:
+                _appeared, gone = self.ready_watch.poll()
+                self._left |= gone
+                if k in self._left and k in self.ready_watch.alive():
+                    self._left.discard(k)
+                    self.rejoined.append(tick)
+                    break
+                if time.monotonic() > deadline or StopRequest.requested:
+                    print(f"plant: robot {k} not back by tick {tick}; its driver watchdog keeps it stopped",
+                          file=sys.stderr, flush=True)
+                    self.alive[k] = False
+                    break
+                time.sleep(0.01)
+
     def drain_commands(self, tick: int) -> None:
         """Real time: take whatever commands arrived since the last tick."""
         now_ns = tick * self.period_ns
         for k, bus in enumerate(self.buses):
-            if not _drain_commands(bus, self.drivers[k], self.cmd_ids, now_ns):
+            commands = _drain_commands(bus, self.cmd_ids)
+            if self.can_faults is not None:
+                commands = self.can_faults[k].to_driver(tick, commands)
+            valid = [self.drivers[k].receive(*frame, now_ns) for frame in commands]
+            if not any(valid):
                 self.missing[k] += 1
 
     def integrate(self, tick: int) -> None:
@@ -131,13 +176,18 @@ class PlantRig:
             "ticks": self.done, "wall_s": wall_s, "cpu_s": cpu_s, "mode": self.args.mode, "late_ticks": self.late_ticks,
             "missing_commands": self.missing,
             "watchdog_trips": [d.watchdog_trips for d in self.drivers],
+            "over_current_trips": [d.over_current_trips for d in self.drivers],
             "rejected_commands": [d.rejected_commands for d in self.drivers],
             "sync_to_command_us": [s.summary() for s in self.latency],
             "physics_us": self.physics.summary(), "can_send_us": self.can_send.summary(),
             "command_wait_us": self.command_wait.summary(),
+            "can_faults": None if self.can_faults is None else [f.stats.as_dict() for f in self.can_faults],
+            "rejoined_at_ticks": self.rejoined,
         }, indent=2) + "\n")
 
     def close(self) -> None:
+        if self.ready_watch is not None:
+            self.ready_watch.close()
         for bus in self.buses:
             bus.shutdown()
 
@@ -149,6 +199,8 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
     start_wall, start_cpu = time.monotonic(), time.process_time()
     try:
         try:
+            if rig.crashes.crashes and args.mode == "lockstep":
+                rig.ready_watch = PresenceWatcher(session, ready_key_all())
             wait_ready(session, list(range(rig.n)), args.ready_timeout_s)
         except TimeoutError as exc:
             print(f"plant: {exc}", file=sys.stderr)
@@ -160,6 +212,7 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
             if StopRequest.requested:
                 break
             if args.mode == "lockstep":
+                rig.await_restarts(tick, args.ready_timeout_s)
                 rig.send_feedback(tick)
                 rig.await_commands(tick, command_timeout_s)
                 rig.integrate(tick)
@@ -210,28 +263,30 @@ def _msg(arbitration_id: int, data: bytes, extended: bool = False) -> can.Messag
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended)
 
 
-def _await_command(bus: can.BusABC, drivers: Any, cmd_ids: frozenset[int], now_ns: int, timeout_s: float) -> bool:
-    """Lockstep: read until each of this robot's command frames of the tick has arrived, or time out."""
+def _await_command(bus: can.BusABC, cmd_ids: frozenset[int], timeout_s: float) -> list[tuple[int, bytes]]:
+    """Lockstep: read until each of this robot's command frames of the tick has arrived (returned, in order),
+    or time out (what arrived so far; empty: none)."""
     deadline = time.monotonic() + timeout_s
     waiting = set(cmd_ids)
+    commands: list[tuple[int, bytes]] = []
     while True:
         msg = bus.recv(timeout=max(deadline - time.monotonic(), 0.0))
         if msg is None:
-            return False
+            return commands
         if msg.arbitration_id in waiting:
-            drivers.receive(msg.arbitration_id, bytes(msg.data), now_ns)  # a refused one is counted there
+            commands.append((msg.arbitration_id, bytes(msg.data)))
             waiting.discard(msg.arbitration_id)
             if not waiting:
-                return True
+                return commands
 
 
-def _drain_commands(bus: can.BusABC, drivers: Any, cmd_ids: frozenset[int], now_ns: int) -> bool:
-    """Real time: take every command that arrived since the last tick; the last valid one counts."""
-    got = False
+def _drain_commands(bus: can.BusABC, cmd_ids: frozenset[int]) -> list[tuple[int, bytes]]:
+    """Real time: every command that arrived since the last tick, in order (the drivers take the last valid one)."""
+    commands = []
     while (msg := bus.recv(timeout=0.0)) is not None:
         if msg.arbitration_id in cmd_ids:
-            got = drivers.receive(msg.arbitration_id, bytes(msg.data), now_ns) or got
-    return got
+            commands.append((msg.arbitration_id, bytes(msg.data)))
+    return commands
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -117,6 +117,8 @@ class VescPair:
         self.rejected_commands = 0
         self.watchdog_trips = 0  # command timeouts
         self.fault_events = 0
+        self.over_current_trips = 0  # injected over-currents (hil.faults)
+        self._forced_over_current = False
 
     @property
     def fault_codes(self) -> tuple[VescFault, VescFault]:
@@ -162,6 +164,14 @@ class VescPair:
             out[index] = vesc.duty_now * v_bus
         return out[0], out[1]
 
+    def set_over_current(self, active: bool) -> None:
+        """An injected over-current (``hil.faults``): while active both VESCs see their current beyond
+        ``l_abs_current_max`` and fault (``ABS_OVER_CURRENT``, motor released, commands ignored for the
+        fault stop time after it ends)."""
+        if active and not self._forced_over_current:
+            self.over_current_trips += 1
+        self._forced_over_current = active
+
     def _check_faults(self, currents_a: list[float], now_ns: int) -> None:
         cfg = self._config
         v_in = cfg.bus_voltage_v
@@ -171,7 +181,7 @@ class VescPair:
                 fault = VescFault.UNDER_VOLTAGE
             elif v_in > cfg.max_vin_v:
                 fault = VescFault.OVER_VOLTAGE
-            elif abs(currents_a[index]) > cfg.abs_current_max_a:
+            elif self._forced_over_current or abs(currents_a[index]) > cfg.abs_current_max_a:
                 fault = VescFault.ABS_OVER_CURRENT
             if fault is not VescFault.NONE:
                 if vesc.fault is VescFault.NONE or now_ns >= vesc.fault_until_ns:
