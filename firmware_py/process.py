@@ -14,7 +14,10 @@ its partners and the robots in the cells around its own (spatial
 subscriptions, see ``firmware_py.neighbour_table``) — and uses exactly those, so runs
 are deterministic. Real time: its own loop on absolute deadlines from
 the moment SYNC(0) arrives, using the latest feedback and neighbour states.
-Writes ``timing/robot<k>.json`` at the end.
+Records its own view of every tick in ``trace/robot<k>.trace`` as it goes
+(``hil.tracelog``: estimate, formation errors, voltages, the neighbour
+states it was handed and the state it published), and writes
+``timing/robot<k>.json`` at the end.
 """
 
 from __future__ import annotations
@@ -28,18 +31,19 @@ import can
 import numpy as np
 
 from firmware_py.can_frames import FirmwareFrames
-from firmware_py.firmware import FirmwareCore, WheelFeedbackSample
+from firmware_py.firmware import FirmwareCore, FirmwareOutput, WheelFeedbackSample
 from firmware_py.ground_link import GroundLink, gain_parameters
 from firmware_py.mavlink_port import UdpMavlinkPort
 from firmware_py.mavlink_vehicle import MavlinkConfig
 from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_ready
 from firmware_py.neighbour_table import NeighbourTable
 from hil.canbus import open_bus, quiet_socketcand_client_logs
-from hil.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns
+from hil.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns, thread_cpu_ns
 from hil.fleet import firmware_config
 from hil.rigargs import RigArgs, StopRequest, parse_rig_args
 from hil.scenario import GAIN_KEYS, load_scenario
 from hil.timing import LatencyStats
+from hil.tracelog import TraceWriter, trace_path
 from hil.zenoh_setup import open_client
 from protocols.can_codec import RobotCanCodec, Sync, WheelFeedback
 from protocols.neighbour import NeighbourState
@@ -82,6 +86,8 @@ class FirmwareProcess:
         self._feedback_rx_ns = 0
         self.ready_token: object | None = None  # the start-up barrier's liveliness token, held while running
         self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
+        self.trace = TraceWriter(trace_path(args.run_dir, self.robot), self.robot, self.config.period_ns)
+        self.trace_cpu = LatencyStats()  # CPU time of recording each tick in the trace
 
     def _ground_link(self, args: RigArgs) -> GroundLink | None:
         settings = self.scenario.mavlink
@@ -112,6 +118,16 @@ class FirmwareProcess:
         self.mavlink_time.add(monotonic_ns() - start)
 
     # ----- ports -----
+    def _record(self, tick: int, out: FirmwareOutput, neighbours: dict[int, NeighbourState]) -> None:
+        """The tick into the trace, after its voltage frame went out."""
+        start = thread_cpu_ns()  # CPU time: the wall time right after a CAN send is mostly preemption
+        self.trace.tick(self.core, tick, tick * self.config.period_ns, out, neighbours)
+        self.trace_cpu.add(thread_cpu_ns() - start)
+
+    def _publish_state(self, tick: int, state: NeighbourState) -> None:
+        self._publish(state)
+        self.trace.published(tick, state)
+
     def _publish(self, state: NeighbourState) -> None:
         """Publish; from the first state after tick 0 on, and whenever this robot changes cells,
         watch the cells around its own and its partners (spatial subscriptions, see
@@ -202,7 +218,7 @@ class FirmwareProcess:
             if sync.tick != tick & 0xFFFF_FFFF:
                 print(f"robot {self.robot}: SYNC({sync.tick}) while expecting {tick}", file=sys.stderr)
             if tick == 0:
-                self._publish(self.core.initial_state())
+                self._publish_state(0, self.core.initial_state())
             t0 = monotonic_ns()
             neighbours = self._states_for(tick)
             feedback = self.frames.feedback() or WheelFeedbackSample(0, 0, 0.0, 0.0)
@@ -213,15 +229,16 @@ class FirmwareProcess:
             self.neighbour_wait.add(t1 - t0)
             self.compute.add(t2 - t1)
             self.can_send.add(monotonic_ns() - t2)
+            self._record(tick, out, neighbours)
             if tick % every == 0:
-                self._publish(self.core.published_state())
+                self._publish_state(tick, self.core.published_state())
             self._service_ground(self.config.tick_time_s(tick))
             expected += 1
             self.ticks_done = expected
 
     def run_realtime(self) -> None:
         ticks, every, period = self.scenario.ticks, self.scenario.exchange_every, self.config.period_ns
-        self._publish(self.core.initial_state())
+        self._publish_state(0, self.core.initial_state())
         while not StopRequest.requested:  # the plant's SYNC(0) starts the clock
             sync = self._take_frames(timeout_s=0.5)
             if sync is not None and sync.tick == 0:
@@ -256,8 +273,9 @@ class FirmwareProcess:
                                  feedback_dt_s=sample_dt)
             self.compute.add(monotonic_ns() - start)
             self._send(out.right_v, out.left_v)
+            self._record(tick, out, neighbours)
             if tick // every != last_tick // every or last_tick < 0:
-                self._publish(self.core.published_state())
+                self._publish_state(tick, self.core.published_state())
             self._service_ground(self.config.tick_time_s(tick))
             last_tick = tick
             self.ticks_done = tick + 1
@@ -284,6 +302,7 @@ class FirmwareProcess:
             "output_digest": self.core.output_digest,
             "neighbours_given_up": sorted(self.neighbours.dead),
             "mavlink_us": self.mavlink_time.summary(),
+            "trace_cpu_us": self.trace_cpu.summary(),
             "mavlink": None if self.ground is None else {
                 "system_id": self.robot + 1, "stats": dataclasses.asdict(self.ground.vehicle.stats),
                 "actions": self.ground.applied, "armed": self.core.armed, "hold": self.core.hold,
@@ -296,6 +315,7 @@ class FirmwareProcess:
                             wake_lateness=self.wake_lateness.samples())
 
     def close(self) -> None:
+        self.trace.close()
         if self.ground is not None:
             self.ground.port.close()
         self.link.close()

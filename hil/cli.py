@@ -96,7 +96,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         _prepare_out(out, args.force)
         from hil.inprocess import run_inprocess
 
-        record, failure, written = run_inprocess(scenario, progress=not args.quiet), None, False
+        record, failure, written = run_inprocess(scenario, progress=not args.quiet, trace_dir=out), None, False
         interrupted = 0
     else:
         from hil.launcher import RigError, RigSetupError, run_rig, use_kernel_can

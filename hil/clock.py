@@ -5,9 +5,12 @@ The process layers time their loops with :func:`monotonic_ns` or the
 ``wake_ns`` that :class:`PeriodicLoop` hands them (their time-outs read
 ``time.monotonic()`` directly). Never ``time.time()`` for intervals, never
 ``sleep(period)`` in a loop; the wall clock is read only for MAVLink
-signing timestamps (:func:`mavlink_signing_epoch_10us`).
+signing timestamps (:func:`mavlink_signing_epoch_10us`) and for the
+recordings' time stamps (:func:`wall_clock_ns`: firmware traces, the
+MAVLink router's tlogs), which are set beside the candump logs' wall clock.
 
-- :func:`monotonic_ns`: ``time.monotonic_ns()`` (CLOCK_MONOTONIC on Linux).
+- :func:`monotonic_ns`: ``time.monotonic_ns()`` (CLOCK_MONOTONIC on Linux); :func:`thread_cpu_ns`:
+  the calling thread's CPU time, for what a piece of work costs.
 - :func:`sleep_until_ns`: sleep until an absolute monotonic deadline.
 - :class:`PeriodicSchedule`: the pure logic of a fixed-rate loop, as
   ros2_control's periodic policy and python-can's cyclic sender do it:
@@ -58,6 +61,8 @@ __all__ = [
     "PeriodicSchedule",
     "monotonic_ns",
     "sleep_until_ns",
+    "thread_cpu_ns",
+    "wall_clock_ns",
 ]
 
 MAX_SPIN_NS = 200_000
@@ -318,6 +323,18 @@ class PeriodicLoop:
 
 
 MAVLINK_SIGNING_EPOCH_S = 1_420_070_400  # 2015-01-01T00:00:00Z, the epoch of MAVLink 2 signing timestamps
+
+
+def thread_cpu_ns() -> int:
+    """CPU time of the calling thread [ns] (``time.thread_time_ns``): what a piece of work costs,
+    without the time the thread spent waiting for a core."""
+    return time.thread_time_ns()
+
+
+def wall_clock_ns() -> int:
+    """Now on the wall clock [ns since the Unix epoch] (``time.time_ns``, CLOCK_REALTIME): the clock of
+    the candump logs, for records that are set beside them; never for intervals."""
+    return time.time_ns()
 
 
 def mavlink_signing_epoch_10us() -> int:

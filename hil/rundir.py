@@ -35,7 +35,9 @@ PLOT_NAMES = ("trajectories.png", "distances.png", "bearing_errors.png", "wheels
 # What the rig writes in its subdirectories (launcher, plant, firmware, CAN medium or recorder).
 _RIG_FILES = {"can": ("*.log", "bus_stats.json", "bus_stats.json.tmp*", ".medium-port"),
               "logs": ("*.log",),
-              "timing": ("*.json", "*_samples.npz")}
+              "timing": ("*.json", "*_samples.npz"),
+              "trace": ("robot*.trace",),
+              "mavlink": ("*.tlog",)}
 COMPLETED = "completed"
 
 
@@ -230,9 +232,10 @@ def clear_run_directory(out: Path) -> None:
     """Remove an earlier run's artefacts from ``out``, and nothing else.
 
     Removed: ``summary.json``, ``truth.csv``, ``scenario.toml``,
-    ``report.md``, the plots (``PLOT_NAMES``) and, in ``can/``, ``logs/``
-    and ``timing/``, the files the rig writes there (candump logs, bus
-    statistics, process logs, timing JSON and sample files); each of these
+    ``report.md``, the plots (``PLOT_NAMES``) and, in ``can/``, ``logs/``,
+    ``timing/``, ``trace/`` and ``mavlink/``, the files the runs write there
+    (candump logs, bus statistics, process logs, timing JSON and sample
+    files, firmware traces, MAVLink tlogs); each of these
     subdirectories goes too once empty. Any other file or directory stays,
     and a symbolic link is removed, never followed. A missing ``out`` is
     left alone.

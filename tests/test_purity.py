@@ -24,6 +24,7 @@ PURE = [
     ROOT / "protocols" / "can_layout.py",
     ROOT / "protocols" / "can_codec.py",
     ROOT / "protocols" / "neighbour.py",
+    ROOT / "protocols" / "firmware_trace.py",
     ROOT / "hil" / "metrics.py",
     ROOT / "hil" / "busload.py",
 ]
