@@ -8,8 +8,9 @@ driver watchdog can be seen acting), everything else is stopped, logs are
 kept. Ctrl-C, SIGTERM and SIGHUP stop everything cleanly (the caller turns them into
 ``Interrupted``: ``hil.lifeline.interrupt_on_signals``), and every child also ends by itself when
 the launcher dies, SIGKILL included (``hil.lifeline.Lifeline``). The run directory is the same as
-in-process, plus ``can/`` (one candump log per bus), ``logs/`` and
-``timing/``.
+in-process, plus ``can/`` (one candump log per bus), ``logs/``,
+``timing/``, ``trace/`` (each firmware's trace) and, with MAVLink on,
+``mavlink/`` (the router's tlogs).
 
 Zenoh security (on by default, ``zenoh_security``): the router requires a
 user and password of every session and enforces access control (each
@@ -241,7 +242,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             children.append(medium)
         if scenario.mavlink.enabled:
             # One router between every vehicle and the ground stations (rig.md, MAVLink routing).
-            mavlink_router = MavlinkRouter(ground_port=scenario.mavlink.ground_port).start()
+            mavlink_router = MavlinkRouter(ground_port=scenario.mavlink.ground_port,
+                                           tlog_dir=out / "mavlink").start()
         with ZenohRouter(security=security) as router:
             try:
                 args = RigArgs(scenario=out / "scenario.toml", run_dir=out, mode=mode, router_port=router.port,

@@ -34,6 +34,15 @@ A frame whose message id the common dialect does not know cannot be checked
 like one), so it is dropped and counted unless ``forward_unknown_msgids=True``
 (then: vehicle -> every ground endpoint, ground -> every vehicle, its target
 field being unreadable).
+**Recording** (``tlog_dir``, which the launcher sets to ``RUN_DIR/mavlink``):
+every frame accepted from each side (routed or not) is appended to
+a standard ``.tlog`` (what ground stations write: before each raw MAVLink
+frame, the wall-clock time it arrived as 8 bytes big-endian, microseconds
+since the Unix epoch; ``mavutil.mavlink_connection(path)`` reads it), one
+file per direction: ``from_vehicles.tlog`` (what the vehicles sent) and
+``from_ground.tlog`` (what ground stations sent). One ``write`` per
+datagram, no user-space buffer: a launcher that is killed keeps what was
+routed. Bytes that do not frame (garbage) are not recorded.
 Only datagrams from 127.0.0.1 (vehicle side) and from the configured endpoints
 (ground side) are accepted; both sockets are non-blocking and a send that the
 kernel cannot queue is dropped and counted, so nothing here waits on a peer.
@@ -58,10 +67,12 @@ import os
 import selectors
 import signal
 import socket
+import struct
 import sys
 import threading
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, fields
+from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -72,14 +83,21 @@ from firmware_py.mavlink_port import (
     require_loopback_host,
     require_udp_port,
 )
-from hil.clock import monotonic_ns
+from hil.clock import monotonic_ns, wall_clock_ns
 
-__all__ = ["DEFAULT_GROUND_PORT", "MavlinkRouter", "MavlinkRouterError", "RouterStats", "main"]
+__all__ = ["DEFAULT_GROUND_PORT", "TLOG_FROM_GROUND", "TLOG_FROM_VEHICLES", "MavlinkRouter", "MavlinkRouterError",
+           "RouterStats", "main"]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_GROUND_PORT = 14550
 """The usual ground-station UDP port (QGroundControl, MAVProxy ``udpin``)."""
+
+TLOG_FROM_VEHICLES = "from_vehicles.tlog"
+"""The tlog of every frame the vehicles sent (in ``tlog_dir``)."""
+TLOG_FROM_GROUND = "from_ground.tlog"
+"""The tlog of every frame the ground stations sent (in ``tlog_dir``)."""
+_TLOG_STAMP = struct.Struct(">Q")  # microseconds since the Unix epoch, before each frame
 
 _MARKER_V2 = 0xFD
 _DRAIN_PER_WAKE = 256  # datagrams read from one socket before looking at the other (fairness)
@@ -218,18 +236,21 @@ class MavlinkRouter:
         Port of the vehicle-side socket; 0 (default) picks an ephemeral one (see :attr:`vehicle_port`).
     forward_unknown_msgids:
         Forward frames whose message id is not in the common dialect (unverifiable) instead of dropping them.
+    tlog_dir:
+        Record every accepted frame of each direction in ``tlog_dir`` (``TLOG_FROM_VEHICLES``,
+        ``TLOG_FROM_GROUND``; see the module docstring); created if missing, earlier files replaced.
 
     Raises
     ------
     firmware_py.mavlink_port.MavlinkPortError
         A host other than 127.0.0.1, a port out of range, or no ground endpoint.
     OSError
-        A socket cannot be opened or bound (e.g. ``vehicle_port`` in use).
+        A socket cannot be opened or bound (e.g. ``vehicle_port`` in use), or a tlog cannot be created.
     """
 
     def __init__(self, ground_port: int = DEFAULT_GROUND_PORT, host: str = LOOPBACK, *,
                  ground_endpoints: Iterable[Address] | None = None, vehicle_port: int = 0,
-                 forward_unknown_msgids: bool = False) -> None:
+                 forward_unknown_msgids: bool = False, tlog_dir: Path | None = None) -> None:
         self._host = require_loopback_host(host, "host")
         if ground_endpoints is None:
             ground_endpoints = [(self._host, ground_port)]
@@ -243,10 +264,20 @@ class MavlinkRouter:
         require_udp_port(vehicle_port, "vehicle_port", allow_zero=True)
 
         self._vehicle_sock = self._bound_socket(vehicle_port)
+        self._tlogs: dict[str, int] = {}
         try:
             self._ground_sock = self._bound_socket(0)
+            if tlog_dir is not None:
+                Path(tlog_dir).mkdir(parents=True, exist_ok=True)
+                for name in (TLOG_FROM_VEHICLES, TLOG_FROM_GROUND):
+                    self._tlogs[name] = os.open(Path(tlog_dir) / name,
+                                                os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
         except OSError:
             self._vehicle_sock.close()
+            if hasattr(self, "_ground_sock"):
+                self._ground_sock.close()
+            for fd in self._tlogs.values():
+                os.close(fd)
             raise
         self._vehicle_port: int = self._vehicle_sock.getsockname()[1]
         self._ground_local_port: int = self._ground_sock.getsockname()[1]
@@ -345,7 +376,7 @@ class MavlinkRouter:
         self._closed = True
         for sock in (self._vehicle_sock, self._ground_sock):
             sock.close()
-        for fd in (self._wake_r, self._wake_w):
+        for fd in (self._wake_r, self._wake_w, *self._tlogs.values()):
             os.close(fd)
 
     def __enter__(self) -> MavlinkRouter:
@@ -422,6 +453,14 @@ class MavlinkRouter:
         self._stats["unknown_msgid_dropped"] += 1
         return False
 
+    def _record(self, tlog: str, frames: list[bytearray]) -> None:
+        """Append the accepted frames of one datagram to a tlog, in one write."""
+        fd = self._tlogs.get(tlog)
+        if fd is None or not frames:
+            return
+        stamp = _TLOG_STAMP.pack(wall_clock_ns() // 1000)
+        os.write(fd, b"".join(stamp + frame for frame in frames))
+
     def _from_vehicle(self, datagram: bytes, source: Address) -> None:
         stats = self._stats
         if source[0] != self._host:
@@ -432,9 +471,11 @@ class MavlinkRouter:
         stats["garbage_chunks"] += chunks
         stats["garbage_bytes"] += garbage
         ground_sock = self._ground_sock
+        accepted = []
         for frame, msg in frames:
             if isinstance(msg, mavlink2.MAVLink_unknown) and not self._admit_unknown():
                 continue
+            accepted.append(frame)
             stats["frames_from_vehicles"] += 1
             self._learn(_source_system(frame), source)
             for endpoint in self._ground_endpoints:
@@ -445,6 +486,7 @@ class MavlinkRouter:
                 if address is not None and address != source and self._send(
                         self._vehicle_sock, frame, address, "frames_to_vehicles"):
                     stats["vehicle_to_vehicle"] += 1
+        self._record(TLOG_FROM_VEHICLES, accepted)
 
     def _from_ground(self, datagram: bytes, source: Address) -> None:
         stats = self._stats
@@ -456,9 +498,11 @@ class MavlinkRouter:
         stats["garbage_chunks"] += chunks
         stats["garbage_bytes"] += garbage
         vehicle_sock = self._vehicle_sock
+        accepted = []
         for frame, msg in frames:
             if isinstance(msg, mavlink2.MAVLink_unknown) and not self._admit_unknown():
                 continue
+            accepted.append(frame)
             stats["frames_from_ground"] += 1
             target = _target_system(msg)
             if not target:  # no target field, or 0: broadcast to every vehicle
@@ -470,6 +514,7 @@ class MavlinkRouter:
                 stats["unknown_system_dropped"] += 1
             else:
                 self._send(vehicle_sock, frame, address, "frames_to_vehicles")
+        self._record(TLOG_FROM_GROUND, accepted)
 
 
 # -- command line ------------------------------------------------------------------------------------------

@@ -317,3 +317,44 @@ def test_mavproxy_headless_sees_every_vehicle_and_commands_reach_the_right_one(t
         assert any(m.get_type() == "PARAM_REQUEST_LIST" for _, m in v.received)
     assert [len(v.got("COMMAND_LONG", command=USER_1)) for v in fleet] == [0, 0, 1]
     assert router.stats().internal_errors == 0
+
+
+def _tlog_messages(path: Path) -> list[tuple[float, bytes, object]]:
+    """(timestamp [s], raw frame, message) of every packet of a tlog, read with mavutil (the reference)."""
+    log = mavutil.mavlink_connection(str(path), dialect="common")
+    try:
+        found = []
+        while (msg := log.recv_match()) is not None:
+            found.append((msg._timestamp, bytes(msg.get_msgbuf()), msg))
+        return found
+    finally:
+        log.close()
+
+
+def test_router_records_every_accepted_frame_of_each_direction_as_a_tlog(gcs, tmp_path: Path) -> None:
+    from hil.mavlink_router import TLOG_FROM_GROUND, TLOG_FROM_VEHICLES
+
+    start_s = time.time()
+    with MavlinkRouter(ground_port=gcs_port(gcs), tlog_dir=tmp_path / "mavlink") as router:
+        fleet = [FakeVehicle(1, router.vehicle_port), FakeVehicle(2, router.vehicle_port, mavlink1=True)]
+        try:
+            connect(gcs, fleet)
+            sent = [fleet[0].heartbeat(custom_mode=5), fleet[1].heartbeat(custom_mode=6)]
+            fleet[0].port.send(b"not mavlink at all")  # garbage: dropped, not recorded
+            heard(gcs, "HEARTBEAT", lambda m: m.custom_mode == 6)
+            gcs.mav.command_long_send(2, 1, USER_1, 0, 42.0, 0, 0, 0, 0, 0, 0)
+            barrier(gcs, fleet, 1.0)
+        finally:
+            for v in fleet:
+                v.port.close()
+        stats = router.stats()
+    end_s = time.time()
+    out = _tlog_messages(tmp_path / "mavlink" / TLOG_FROM_VEHICLES)
+    into = _tlog_messages(tmp_path / "mavlink" / TLOG_FROM_GROUND)
+    assert len(out) == stats.frames_from_vehicles == 4 and len(into) == stats.frames_from_ground == 2
+    assert [raw for _, raw, _ in out[2:]] == sent  # byte for byte, MAVLink 1 included
+    assert [m.get_srcSystem() for _, _, m in out] == [1, 2, 1, 2]
+    assert [(m.get_type(), m.target_system) for _, _, m in into] == [("COMMAND_LONG", 2), ("COMMAND_LONG", 0)]
+    stamps = [t for t, _, _ in out + into]
+    assert all(start_s - 1e-3 <= t <= end_s + 1e-3 for t in stamps)
+    assert [t for t, _, _ in out] == sorted(t for t, _, _ in out)
