@@ -3,7 +3,8 @@
     python -m hil.mcap_export RUN_DIR [--out FILE] [--scene-rate HZ] [--no-can]
 
 or :func:`write_mcap`. It reads what the run directory holds (``truth.csv``,
-``scenario.toml``, ``summary.json``, ``can/*.log``, ``timing/``) and writes
+``scenario.toml``, ``summary.json``, ``can/*.log``, ``timing/``, ``trace/``,
+``mavlink/*.tlog``) and writes
 ``RUN_DIR/run.mcap`` (zstd chunks, fully indexed): protobuf messages, the
 Foxglove schemas (``foxglove-schemas-protobuf``) where Foxglove has one, and
 the project's own (``formation_sil.*``, built at import from descriptors:
@@ -34,12 +35,37 @@ written in log-time order. Channels (``K`` a robot, ``I`` a follower,
   one to one onto the ticks (lockstep): control step and feedback-to-voltage time;
 - ``/can/BUS/raw`` (``formation_sil.CanFrame``), every frame of ``can/BUS.log``, in file order;
 - ``/can/BUS/NAME`` (``formation_sil.dbc.NAME``), every frame that decodes as DBC message ``NAME``:
-  one field per signal (and ``SIGNAL_label`` for signals with value names), generated from the DBC.
+  one field per signal (and ``SIGNAL_label`` for signals with value names), generated from the DBC;
+
+each firmware's own view, from its trace (``trace/robotK.trace``, ``hil.tracelog``; rig and in-process
+runs), at each tick's sample time:
+
+- ``/robotK/estimate`` (``foxglove.PoseInFrame``), every tick the firmware computed: its dead-reckoned pose;
+- ``/robotK/firmware`` (``formation_sil.FirmwareState``), every such tick: the estimate with wheel speeds,
+  its offset point, the voltages it computed, its flags (armed, hold, saturation, a partner lost) and the
+  estimate's error against the truth row of the same tick;
+- ``/robotI/firmware_errors`` (``formation_sil.FirmwareFormationError``), every tick of a follower: the
+  distance and bearing errors as the firmware computes them (``FirmwareCore.formation_errors``; NaN
+  without a parent state), beside the truth's;
+- ``/robotK/neighbours`` (``formation_sil.NeighbourStates``), at each tick whose neighbour states differ
+  from the previous tick's (an exchange): the states it was handed, as received (id, tick, stamp, age,
+  every field of the payload);
+- ``/robotK/published`` (``formation_sil.NeighbourState``), every state it published;
+
+and the MAVLink router's tlogs (``mavlink/``, ``hil.mavlink_router``; rig runs with MAVLink on), one
+``formation_sil.MavlinkMessage`` per packet (name, ids, sequence, target, signed, the fields as JSON text,
+the raw frame in hex):
+
+- ``/mavlink/robotK/out``: every message robot K's vehicle sent (source system K + 1);
+- ``/mavlink/robotK/in``: every ground-station message targeted at system K + 1;
+  ``/mavlink/broadcast/in``: those without a target (or target 0), which go to every vehicle
+  (a system that is no robot's: ``/mavlink/systemS/...``).
 
 The decoded status frames (``/can/BUS/DriverStatusRight``, ``...Left``) are
 the drivers' status: state (and its DBC label), fault bits, bus voltage,
 refused commands. Also in the file: metadata ``run`` (scenario, seed, mode,
-controller, how it ended, the time alignment) and attachments: the run's
+controller, how it ended, the time alignments, the cut-short bytes of a
+trace or tlog) and attachments: the run's
 ``scenario.toml``, ``summary.json``, ``report.md``, ``can/bus_stats.json``,
 ``timing/*.json`` and the layout.
 
@@ -54,6 +80,17 @@ firmware's voltage command) at the time of the SYNC before it. A log without
 any SYNC falls back to its wall clock less its first frame's. The wall time
 stays in each raw frame's ``receive_time`` and in the MCAP publish time.
 
+**Time alignment of the MAVLink messages.** The tlogs stamp each packet with
+the wall clock at which the router received it, the clock of the candump
+logs. A message is placed at the tick of the last SYNC any bus's log received
+before it (the earliest wall time of each SYNC over the buses, a running
+maximum): the same clock and the same ticks as the CAN frames, for every
+message, from the vehicles or the ground. (The vehicles' ``time_boot_ms``,
+which is simulated time, is carried only by some telemetry, never by a ground
+station's messages; the tests check the placement against it.) The wall time
+stays in ``receive_time`` and the publish time. Without any SYNC: the tlog's
+wall clock less its first packet's.
+
 Exceptions: :class:`hil.rundir.RunDirectoryError` for a run directory that
 cannot be read (the message names the file); ``OSError`` if the output
 cannot be written. ``main`` turns either into one line and exit status 2.
@@ -63,6 +100,7 @@ from __future__ import annotations
 
 import argparse
 import heapq
+import json
 import math
 import os
 import re
@@ -90,8 +128,11 @@ from hil.mcap_writer import McapFile
 from hil.metrics import SETTLE_S, ZETA_BEARING_RAD, ZETA_DISTANCE_M, TruthView, frame_heading, pair_kinds
 from hil.rundir import RunDirectoryError, read_run_directory
 from hil.scenario import Scenario
+from hil.tracelog import TraceError, read_trace, trace_path
 from protocols.can_codec import RobotCanCodec
 from protocols.can_layout import CRC_SIGNAL, CanCodecError, MessageLayout, compile_message
+from protocols.firmware_trace import FirmwareTrace, TickFlags
+from protocols.neighbour import NeighbourState, NeighbourStatus
 
 __all__ = ["DEFAULT_NAME", "LAYOUT_RESOURCE", "SCENE_RATE_HZ", "layout_path", "main", "write_mcap"]
 
@@ -142,6 +183,25 @@ _OWN_MESSAGES: dict[str, list[tuple[str, str]]] = {
                    ("at_voltage_limit", _BOOL), ("l_min_m", _D), ("l_max_m", _D), ("zeta1_m", _D),
                    ("zeta2_rad", _D)],
     "FirmwareTiming": [("timestamp", _TS), ("robot", _U32), ("compute_us", _D), ("feedback_to_voltage_us", _D)],
+    "FirmwareState": [("timestamp", _TS), ("record_time", _TS), ("robot", _U32), ("tick", _I64), ("x_m", _D),
+                      ("y_m", _D), ("theta_rad", _D), ("v_right_rad_s", _D), ("v_left_rad_s", _D), ("hx_m", _D),
+                      ("hy_m", _D), ("hvx_m_s", _D), ("hvy_m_s", _D), ("right_v", _D), ("left_v", _D),
+                      ("armed", _BOOL), ("hold", _BOOL), ("right_saturated", _BOOL), ("left_saturated", _BOOL),
+                      ("neighbour_lost", _BOOL), ("x_error_m", _D), ("y_error_m", _D), ("theta_error_rad", _D),
+                      ("position_error_m", _D)],
+    "FirmwareFormationError": [("timestamp", _TS), ("follower", _U32), ("parent", _U32), ("tick", _I64),
+                               ("parent_known", _BOOL), ("distance_error_m", _D), ("bearing_error_rad", _D),
+                               ("truth_distance_error_m", _D), ("truth_bearing_error_rad", _D)],
+    "NeighbourState": [("timestamp", _TS), ("robot", _U32), ("tick", _I64), ("stamp_ns", _I64), ("age_s", _D),
+                       ("x_m", _D), ("y_m", _D), ("theta_rad", _D), ("hx_m", _D), ("hy_m", _D), ("hvx_m_s", _D),
+                       ("hvy_m_s", _D), ("omega_rad_s", _D), ("frame_heading_rad", _D), ("frame_rate_rad_s", _D),
+                       ("status", _U32), ("status_label", _STR)],
+    "NeighbourStates": [("timestamp", _TS), ("robot", _U32), ("tick", _I64),
+                        ("states", "*.formation_sil.NeighbourState")],
+    "MavlinkMessage": [("timestamp", _TS), ("receive_time", _TS), ("plant_tick", _I64), ("direction", _STR),
+                       ("name", _STR), ("msgid", _U32), ("sysid", _U32), ("compid", _U32), ("seq", _U32),
+                       ("target_system", _U32), ("target_component", _U32), ("signed", _BOOL), ("fields_json", _STR),
+                       ("raw", _STR)],
 }
 _IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
@@ -460,11 +520,9 @@ def _timing_samples(run: Path, robots: int, ticks: int) -> dict[int, tuple[list[
     return found
 
 
-def _truth_batches(out: _Out, run: _Run, timing: dict[int, tuple[list[float], list[float]]],
-                   scene_every: int) -> Iterator[_Batch]:
+def _truth_batches(out: _Out, run: _Run, view: TruthView, dv: _Derived,
+                   timing: dict[int, tuple[list[float], list[float]]], scene_every: int) -> Iterator[_Batch]:
     s, own = run.scenario, _schemas().own
-    view = TruthView.of(run.truth, s.robot_count)
-    dv = _derive(s, view)
     n = s.robot_count
     times = np.round(view.t * 1e9).astype(np.int64).tolist()
     x, y = view.x.tolist(), view.y.tolist()
@@ -706,6 +764,275 @@ class _BusExport:
                 yield t_ns, records(*item, -1, t_ns)
 
 
+# --------------------------------------------------------------------------- firmware traces
+
+def _read_traces(run: Path, robots: int) -> dict[int, FirmwareTrace]:
+    """Every firmware trace the run directory holds (``trace/robotK.trace``), by robot."""
+    found = {}
+    for k in range(robots):
+        path = trace_path(run, k)
+        if not path.is_file():
+            continue
+        try:
+            trace = read_trace(path)
+        except (OSError, TraceError) as exc:
+            raise RunDirectoryError(f"{path}: cannot be read: {exc}") from None
+        if trace.robot != k:
+            raise RunDirectoryError(f"{path}: the trace of robot {trace.robot}, not robot {k}")
+        found[k] = trace
+    return found
+
+
+def _status_label(status: int) -> str:
+    return "|".join(flag.name or "" for flag in NeighbourStatus if flag and status & flag) or "OK"
+
+
+def _neighbour_fields(state: NeighbourState, t_ns: int, period_ns: int) -> dict[str, Any]:
+    """A ``formation_sil.NeighbourState``'s fields; its timestamp is the publishing tick's, ``age_s`` its age
+    at ``t_ns``."""
+    return {"timestamp": _ts(state.tick * period_ns), "robot": state.robot_id, "tick": state.tick,
+            "stamp_ns": state.stamp_ns, "age_s": (t_ns - state.stamp_ns) * 1e-9, "x_m": state.x_m, "y_m": state.y_m,
+            "theta_rad": state.theta_rad, "hx_m": state.hx_m, "hy_m": state.hy_m, "hvx_m_s": state.hvx_m_s,
+            "hvy_m_s": state.hvy_m_s, "omega_rad_s": state.omega_rad_s,
+            "frame_heading_rad": state.frame_heading_rad, "frame_rate_rad_s": state.frame_rate_rad_s,
+            "status": int(state.status), "status_label": _status_label(int(state.status))}
+
+
+def _trace_batches(out: _Out, run: _Run, view: TruthView, dv: _Derived, k: int,
+                   trace: FirmwareTrace) -> Iterator[_Batch]:
+    """Robot ``k``'s own view, tick by tick (module docstring): estimate, state, formation errors, the
+    neighbour states it was handed (when they change) and the states it published."""
+    own = _schemas().own
+    period = trace.period_ns
+    estimate_id = out.channel(f"/robot{k}/estimate", PoseInFrame)
+    state_id = out.channel(f"/robot{k}/firmware", own["FirmwareState"])
+    follower = next(((c, parent) for c, (child, parent, _) in enumerate(dv.followers) if child == k), None)
+    errors_id = out.channel(f"/robot{k}/firmware_errors", own["FirmwareFormationError"]) if follower else None
+    neighbours_id = out.channel(f"/robot{k}/neighbours", own["NeighbourStates"]) if trace.neighbours else None
+    published_id = out.channel(f"/robot{k}/published", own["NeighbourState"]) if trace.published else None
+    rows = len(view.t)
+    values = trace.values
+    ticks, t_ns_all, wall_all, flags_all = (a.tolist() for a in (trace.ticks, trace.t_ns, trace.wall_ns, trace.flags))
+    xs, ys, th = values[:, 0], values[:, 1], values[:, 2]
+    qz, qw = np.sin(0.5 * th).tolist(), np.cos(0.5 * th).tolist()
+    idx = np.clip(trace.ticks, 0, max(rows - 1, 0))
+    in_truth = (trace.ticks < rows).tolist()
+    dx, dy = xs - view.x[idx, k], ys - view.y[idx, k]
+    dth = _wrap(th - view.theta[idx, k])
+    err = np.column_stack([dx, dy, dth, np.hypot(dx, dy)]).tolist()
+    truth_e = (np.column_stack([dv.e_distance[idx, follower[0]], dv.e_bearing[idx, follower[0]]]).tolist()
+               if follower else None)
+    rows_v = values.tolist()
+    pose = PoseInFrame(frame_id=WORLD)
+    state = own["FirmwareState"](robot=k)
+    error = own["FirmwareFormationError"](follower=k, parent=follower[1]) if follower else None
+    neighbours = list(trace.neighbours)
+    published = list(trace.published)
+    n_at = p_at = 0
+    nan = math.nan
+    for r, tick in enumerate(ticks):
+        t_ns, wall_ns = t_ns_all[r], wall_all[r]
+        records: list[_Record] = []
+        add = records.append
+        while n_at < len(neighbours) and neighbours[n_at][0] <= tick:
+            n_tick, states = neighbours[n_at]
+            n_at += 1
+            if n_tick == tick and neighbours_id is not None:
+                msg = own["NeighbourStates"](timestamp=_ts(t_ns), robot=k, tick=tick,
+                                             states=[_neighbour_fields(st, t_ns, period) for st in states])
+                add((neighbours_id, msg.SerializeToString(), wall_ns))
+        v = rows_v[r]
+        _stamp(pose.timestamp, t_ns)
+        pose.pose.position.x, pose.pose.position.y = v[0], v[1]
+        pose.pose.orientation.z, pose.pose.orientation.w = qz[r], qw[r]
+        add((estimate_id, pose.SerializeToString(), wall_ns))
+        _stamp(state.timestamp, t_ns)
+        _stamp(state.record_time, wall_ns)
+        state.tick = tick
+        (state.x_m, state.y_m, state.theta_rad, state.v_right_rad_s, state.v_left_rad_s, state.hx_m, state.hy_m,
+         state.hvx_m_s, state.hvy_m_s) = v[:9]
+        state.right_v, state.left_v = v[11], v[12]
+        f = flags_all[r]
+        state.armed, state.hold = bool(f & TickFlags.ARMED), bool(f & TickFlags.HOLD)
+        state.right_saturated = bool(f & TickFlags.RIGHT_SATURATED)
+        state.left_saturated = bool(f & TickFlags.LEFT_SATURATED)
+        state.neighbour_lost = bool(f & TickFlags.NEIGHBOUR_LOST)
+        e = err[r] if in_truth[r] else (nan, nan, nan, nan)
+        state.x_error_m, state.y_error_m, state.theta_error_rad, state.position_error_m = e
+        add((state_id, state.SerializeToString(), wall_ns))
+        if error is not None and errors_id is not None and truth_e is not None:
+            _stamp(error.timestamp, t_ns)
+            error.tick = tick
+            error.distance_error_m, error.bearing_error_rad = v[9], v[10]
+            error.parent_known = not math.isnan(v[9])
+            error.truth_distance_error_m, error.truth_bearing_error_rad = truth_e[r] if in_truth[r] else (nan, nan)
+            add((errors_id, error.SerializeToString(), wall_ns))
+        while p_at < len(published) and published[p_at][0] <= tick:
+            p_tick, st = published[p_at]
+            p_at += 1
+            if published_id is not None:
+                msg = own["NeighbourState"](**_neighbour_fields(st, p_tick * period, period))
+                add((published_id, msg.SerializeToString(), wall_ns))
+        yield t_ns, records
+
+
+# --------------------------------------------------------------------------- MAVLink
+
+_MAVLINK_V1, _MAVLINK_V2 = 0xFE, 0xFD
+_SIGNED = 0x01
+
+
+class _Tlog(NamedTuple):
+    direction: str  # "out": sent by a vehicle; "in": sent by a ground station
+    path: Path
+    packets: list[tuple[int, bytes]]  # (wall time [us since the epoch], raw frame)
+    cut_short_bytes: int
+
+
+def _split_tlog(data: bytes) -> tuple[list[tuple[int, bytes]], int]:
+    """The (timestamp, frame) packets of a tlog, framed by the MAVLink header's length; a partial
+    last packet is dropped and counted. Raises ValueError at bytes that are not a frame."""
+    packets = []
+    at, size = 0, len(data)
+    while at + 8 < size:
+        stamp = int.from_bytes(data[at:at + 8], "big")
+        marker = data[at + 8]
+        if marker == _MAVLINK_V2:
+            if at + 11 > size:
+                break
+            length = 12 + data[at + 9] + (13 if data[at + 10] & _SIGNED else 0)
+        elif marker == _MAVLINK_V1:
+            length = 8 + data[at + 9]
+        else:
+            raise ValueError(f"byte {at + 8}: 0x{marker:02X} does not start a MAVLink frame")
+        if at + 8 + length > size:
+            break
+        packets.append((stamp, data[at + 8:at + 8 + length]))
+        at += 8 + length
+    return packets, size - at
+
+
+def _read_tlogs(run: Path) -> list[_Tlog]:
+    """The MAVLink router's tlogs (``mavlink/``; see ``hil.mavlink_router``)."""
+    from hil.mavlink_router import TLOG_FROM_GROUND, TLOG_FROM_VEHICLES
+
+    found = []
+    for name, direction in ((TLOG_FROM_VEHICLES, "out"), (TLOG_FROM_GROUND, "in")):
+        path = run / "mavlink" / name
+        if not path.is_file():
+            continue
+        try:
+            packets, cut = _split_tlog(path.read_bytes())
+        except (OSError, ValueError) as exc:
+            raise RunDirectoryError(f"{path}: cannot be read: {exc}") from None
+        found.append(_Tlog(direction, path, packets, cut))
+    return found
+
+
+_SYNC_LINE = r"^\((\d+)\.(\d{1,9})\) \S+ %03X#([0-9A-Fa-f]{2,16})"
+
+
+def _sync_clock(run: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(wall_ns, tick)``, both ascending: for each plant tick the earliest wall time at which any bus's
+    candump log received its SYNC (a running maximum, so that the map is monotone). Empty without logs."""
+    schemas = _schemas()
+    layout = schemas.dbc[schemas.sync_id].layout
+    pattern = re.compile(_SYNC_LINE % schemas.sync_id, re.MULTILINE)
+    first: dict[int, int] = {}
+    for path in sorted((run / "can").glob("*.log")):
+        try:
+            text = path.read_text(encoding="ascii")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise RunDirectoryError(f"{path}: cannot be read: {exc}") from None
+        tick: int | None = None
+        last_raw = 0
+        for m in pattern.finditer(text):
+            try:
+                raw = int(layout.unpack(bytes.fromhex(m.group(3)))[0])
+            except CanCodecError:
+                continue
+            tick = raw if tick is None else tick + ((raw - last_raw) % _UINT32)
+            last_raw = raw
+            wall = int(m.group(1)) * _NS + int(m.group(2).ljust(9, "0"))
+            if wall < first.get(tick, wall + 1):
+                first[tick] = wall
+    ticks = np.array(sorted(first), dtype=np.int64)
+    walls = np.maximum.accumulate(np.array([first[t] for t in ticks.tolist()], dtype=np.int64)) if first else \
+        np.empty(0, dtype=np.int64)
+    return walls, ticks
+
+
+def _json_value(value: object) -> object:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, (bytes, bytearray)):
+        return list(value)
+    if isinstance(value, list):
+        return [_json_value(v) for v in value]
+    return value
+
+
+def _mavlink_topic(tlog: _Tlog, msg: Any, robots: int) -> tuple[str, int]:
+    """The channel of a message and its target system (0: none). A vehicle's message goes to its robot's
+    ``out``; a ground station's to its target robot's ``in``, or ``/mavlink/broadcast/in`` without one."""
+    target = getattr(msg, "target_system", None)
+    target = int(target) if isinstance(target, int) else 0
+    if tlog.direction == "out":
+        system = msg.get_srcSystem()
+    else:
+        system = target
+        if system == 0:
+            return "/mavlink/broadcast/in", 0
+    name = f"robot{system - 1}" if 1 <= system <= robots else f"system{system}"
+    return f"/mavlink/{name}/{tlog.direction}", target
+
+
+def _mavlink_batches(out: _Out, tlogs: list[_Tlog], clock: tuple[np.ndarray, np.ndarray],
+                     s: Scenario) -> Iterator[_Batch]:
+    """Every tlog packet as a ``formation_sil.MavlinkMessage``, placed on the simulated axis by the SYNC
+    clock (module docstring), in time order."""
+    from pymavlink.dialects.v20 import common as mavlink2  # the dialect explicitly, never via mavutil
+
+    cls = _schemas().own["MavlinkMessage"]
+    walls, ticks = clock
+    first_us = min((p[0][0] for t in tlogs for p in [t.packets] if p), default=0)
+    items: list[tuple[int, int, int, bytes, int]] = []  # (t_ns, order, channel, data, wall time [ns])
+    order = 0
+    for tlog in tlogs:
+        parser = mavlink2.MAVLink(None)
+        parser.robust_parsing = True
+        for stamp_us, frame in tlog.packets:
+            decoded = parser.parse_buffer(frame) or []
+            msg = next((m for m in decoded if not isinstance(m, mavlink2.MAVLink_bad_data)), None)
+            wall_ns = stamp_us * 1000
+            if ticks.size:
+                at = int(np.searchsorted(walls, wall_ns, side="right")) - 1
+                tick = int(ticks[max(at, 0)])
+                t_ns = tick * s.period_ns
+            else:  # no SYNC to map through: the tlog's own clock from its first packet
+                tick, t_ns = -1, max(0, (stamp_us - first_us) * 1000)
+            signed = frame[0] == _MAVLINK_V2 and bool(frame[2] & _SIGNED)
+            seq = frame[4] if frame[0] == _MAVLINK_V2 else frame[2]
+            if msg is None:
+                topic, target = f"/mavlink/undecoded/{tlog.direction}", 0
+                fields: dict[str, Any] = {"name": "", "msgid": 0, "sysid": 0, "compid": 0, "fields_json": "{}"}
+            else:
+                topic, target = _mavlink_topic(tlog, msg, s.robot_count)
+                content = {k: _json_value(v) for k, v in msg.to_dict().items() if k != "mavpackettype"}
+                fields = {"name": msg.get_type(), "msgid": msg.get_msgId(), "sysid": msg.get_srcSystem(),
+                          "compid": msg.get_srcComponent(), "fields_json": json.dumps(content, allow_nan=False)}
+            target_component = getattr(msg, "target_component", 0) if msg is not None else 0
+            record = cls(timestamp=_ts(t_ns), receive_time=_ts(wall_ns), plant_tick=tick, direction=tlog.direction,
+                         seq=seq, target_system=target,
+                         target_component=target_component if isinstance(target_component, int) else 0,
+                         signed=signed, raw=frame.hex().upper(), **fields)
+            items.append((t_ns, order, out.channel(topic, cls), record.SerializeToString(), wall_ns))
+            order += 1
+    items.sort(key=itemgetter(0, 1))
+    for t_ns, _, channel_id, data, wall_ns in items:
+        yield t_ns, [(channel_id, data, wall_ns)]
+
+
 # --------------------------------------------------------------------------- the export
 
 def write_mcap(run_dir: Path, out: Path | None = None, *, scene_rate_hz: float = SCENE_RATE_HZ,
@@ -715,8 +1042,9 @@ def write_mcap(run_dir: Path, out: Path | None = None, *, scene_rate_hz: float =
     Parameters
     ----------
     run_dir : Path
-        A run directory (``truth.csv``, ``scenario.toml``, ``summary.json``; ``can/*.log`` and ``timing/``
-        where the rig wrote them: an in-process run has none, and its file has no CAN channels).
+        A run directory (``truth.csv``, ``scenario.toml``, ``summary.json``; ``can/*.log``, ``timing/`` and
+        ``mavlink/*.tlog`` where the rig wrote them: an in-process run has none, and its file has no CAN,
+        timing or MAVLink channels; ``trace/`` where the firmware wrote their traces).
     out : Path, optional
         The file to write; default ``run_dir / "run.mcap"``. Written to a temporary file beside it and
         renamed: an export that fails leaves no partial file.
@@ -748,18 +1076,27 @@ def write_mcap(run_dir: Path, out: Path | None = None, *, scene_rate_hz: float =
         bus_frames[path.stem], dropped[path.stem] = _read_log(path)
     scene_every = max(1, round(s.control_rate_hz / scene_rate_hz))
     timing = _timing_samples(run_dir, s.robot_count, len(run.truth))
+    traces = _read_traces(run_dir, s.robot_count)
+    mavlink = _read_tlogs(run_dir)
     partial = out.with_name(f".{out.name}.partial")
     try:
         with open(partial, "wb") as stream:
             mcap = _Out(stream)
-            streams = [_truth_batches(mcap, run, timing, scene_every)]
+            view = TruthView.of(run.truth, s.robot_count)
+            dv = _derive(s, view)
+            streams = [_truth_batches(mcap, run, view, dv, timing, scene_every)]
+            streams += [_trace_batches(mcap, run, view, dv, k, trace) for k, trace in traces.items()]
             streams += [_BusExport(mcap, bus).batches(frames, s.period_ns) for bus, frames in bus_frames.items()]
+            if mavlink:
+                streams.append(_mavlink_batches(mcap, mavlink, _sync_clock(run_dir), s))
             add = mcap.writer.add_message
             for t_ns, records in heapq.merge(*streams, key=itemgetter(0)):
                 for channel_id, data, publish_ns in records:
                     add(channel_id, t_ns, data, publish_ns)
             # After the data (metadata and attachments may sit anywhere): the count of cut-short lines is known.
-            _write_attachments(mcap.writer, run_dir, run, dropped, scene_every)
+            _write_attachments(mcap.writer, run_dir, run, dropped, scene_every,
+                               {k: t.cut_short_bytes for k, t in traces.items()},
+                               {t.path.name: t.cut_short_bytes for t in mavlink})
             mcap.writer.finish()
         os.replace(partial, out)
     finally:
@@ -768,7 +1105,8 @@ def write_mcap(run_dir: Path, out: Path | None = None, *, scene_rate_hz: float =
     return out
 
 
-def _write_attachments(writer: McapFile, run_dir: Path, run: _Run, dropped: dict[str, int], scene_every: int) -> None:
+def _write_attachments(writer: McapFile, run_dir: Path, run: _Run, dropped: dict[str, int], scene_every: int,
+                       trace_cut: dict[int, int], tlog_cut: dict[str, int]) -> None:
     s, summary = run.scenario, run.summary
     meta = {key: str(summary.get(key, "")) for key in ("scenario", "seed", "mode", "controller", "ended",
                                                          "all_pass", "simulated_s", "wall_s", "build")}
@@ -778,7 +1116,12 @@ def _write_attachments(writer: McapFile, run_dir: Path, run: _Run, dropped: dict
         "can_alignment": "frame at the tick it belongs to (plant and driver frames: the SYNC after them; others: "
                          "the SYNC before them); candump wall time in receive_time and the publish time",
         "scene_every_ticks": str(scene_every),
+        "trace_alignment": "each firmware tick at its sample time (tick x period); its wall time in record_time",
+        "mavlink_alignment": "wall clock of the router's tlog mapped through the CAN logs' SYNC frames: a message "
+                             "at the tick of the last SYNC received before it; wall time in receive_time",
     })
+    meta.update({f"trace_cut_short_bytes_robot{k}": str(n) for k, n in trace_cut.items() if n})
+    meta.update({f"tlog_cut_short_bytes_{name}": str(n) for name, n in tlog_cut.items() if n})
     meta.update({f"can_cut_short_lines_{bus}": str(n) for bus, n in dropped.items() if n})
     writer.add_metadata("run", meta)
     files = [run_dir / name for name in ("scenario.toml", "summary.json", "report.md")]

@@ -3,7 +3,8 @@
 ``lockstep_run_dir(factory)`` runs the default scenario for 1 s on the rig in
 lockstep (CAN medium or kernel vcan, as ``--can auto`` chooses) and writes
 the run directory as ``formation-sil run`` does; ``inprocess_run_dir`` the same
-in-process (no ``can/``). Each is made at most once per session, under the
+in-process, with the firmware traces as ``formation-sil run --mode inprocess`` writes
+them (no ``can/``). Each is made at most once per session, under the
 session's ``tmp_path_factory``, whichever test module asks first.
 """
 
@@ -39,7 +40,7 @@ def inprocess_run_dir(factory: pytest.TempPathFactory) -> Path:
         from hil.rundir import write_run_directory
 
         out = factory.mktemp("inprocess-run")
-        write_run_directory(run_inprocess(load_scenario().with_overrides(duration_s=DURATION_S), progress=False),
-                            out, plots=False)
+        scenario = load_scenario().with_overrides(duration_s=DURATION_S)
+        write_run_directory(run_inprocess(scenario, progress=False, trace_dir=out), out, plots=False)
         _MADE["inprocess"] = out
     return _MADE["inprocess"]

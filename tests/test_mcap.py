@@ -26,6 +26,7 @@ from hil.mcap_export import DEFAULT_NAME, _read_log, layout_path, main, write_mc
 from hil.metrics import TruthView
 from hil.rundir import RunDirectoryError, read_summary, read_truth_csv
 from hil.scenario import load_scenario
+from hil.tracelog import read_trace, trace_path
 from protocols.can_codec import RobotCanCodec
 
 pytestmark = [pytest.mark.timeout(240)]
@@ -81,6 +82,8 @@ def test_default_path_channels_and_schemas(lockstep: Export) -> None:
         expected |= {f"/robot{k}/pose": "foxglove.PoseInFrame", f"/robot{k}/wheels": "formation_sil.WheelState",
                      f"/timing/robot{k}": "formation_sil.FirmwareTiming",
                      f"/can/vcan{k}/raw": "formation_sil.CanFrame"}
+        expected |= _firmware_channels(k)
+        expected[f"/mavlink/robot{k}/out"] = "formation_sil.MavlinkMessage"  # no ground station: nothing in
         expected |= {f"/can/vcan{k}/{name}": f"formation_sil.dbc.{name}"
                      for name in ("Sync", "MotorVoltageCmd", "WheelFeedbackRight", "WheelFeedbackLeft",
                                   "DriverStatusRight", "DriverStatusLeft")}
@@ -88,6 +91,15 @@ def test_default_path_channels_and_schemas(lockstep: Export) -> None:
     assert lockstep.schema_of == expected
     assert all(c.message_encoding == "protobuf" for c in lockstep.topics.values())
     assert {s.encoding for s in lockstep.summary.schemas.values()} == {"protobuf"}
+
+
+def _firmware_channels(k: int) -> dict[str, str]:
+    channels = {f"/robot{k}/estimate": "foxglove.PoseInFrame", f"/robot{k}/firmware": "formation_sil.FirmwareState",
+                f"/robot{k}/neighbours": "formation_sil.NeighbourStates",
+                f"/robot{k}/published": "formation_sil.NeighbourState"}
+    if k > 0:
+        channels[f"/robot{k}/firmware_errors"] = "formation_sil.FirmwareFormationError"
+    return channels
 
 
 def test_messages_are_in_time_order(lockstep: Export) -> None:
@@ -219,10 +231,132 @@ def test_scene_layout_and_attachments(lockstep: Export) -> None:
 
 
 def test_inprocess_run_has_no_can_channels(inprocess: Export) -> None:
-    assert not [t for t in inprocess.topics if t.startswith("/can/") or t.startswith("/timing/")]
+    assert not [t for t in inprocess.topics if t.startswith(("/can/", "/timing/", "/mavlink/"))]
     truth = _truth(inprocess.run)
     assert len(inprocess.messages["/robot0/pose"]) == len(truth)
     assert inprocess.metadata["run"]["mode"] == "inprocess"
+
+
+def test_inprocess_run_has_the_firmware_channels_and_the_rigs_values(inprocess: Export, lockstep: Export) -> None:
+    """The in-process runner writes the same traces: same channels, and (same seed, same law, deterministic
+    lockstep) the same estimate, errors, voltages and published states, bit for bit."""
+    n = load_scenario(inprocess.run / "scenario.toml").robot_count
+    here = {k: read_trace(trace_path(inprocess.run, k)) for k in range(n)}
+    sent_here = {s for trace in here.values() for _, s in trace.published}
+    for k in range(n):
+        for topic, schema in _firmware_channels(k).items():
+            assert inprocess.schema_of[topic] == schema
+        rig = read_trace(trace_path(lockstep.run, k))
+        assert np.array_equal(rig.ticks, here[k].ticks) and np.array_equal(rig.flags, here[k].flags)
+        assert np.array_equal(rig.values, here[k].values, equal_nan=True)
+        assert rig.published == here[k].published
+        # In process a firmware is handed every robot's latest state; on the rig the latest to have arrived
+        # of the robots it watches (spatial subscriptions, README "Scale"), which the law treats the same.
+        # Either way, states the in-process senders published.
+        assert all(state in sent_here for _, states in rig.neighbours for state in states)
+        assert len(rig.neighbours) == len(here[k].neighbours)
+
+
+def test_estimate_one_per_tick_within_dead_reckoning_error_of_the_truth(lockstep: Export) -> None:
+    truth = _truth(lockstep.run)
+    s = load_scenario(lockstep.run / "scenario.toml")
+    view = TruthView.of(truth, s.robot_count)
+    times = np.round(view.t * 1e9).astype(np.int64).tolist()
+    for k in range(s.robot_count):
+        trace = read_trace(trace_path(lockstep.run, k))
+        assert trace.ticks.tolist() == list(range(len(truth))) and trace.cut_short_bytes == 0
+        estimates = lockstep.messages[f"/robot{k}/estimate"]
+        states = lockstep.messages[f"/robot{k}/firmware"]
+        assert [t for t, _, _ in estimates] == [t for t, _, _ in states] == times  # one per tick, at its time
+        x = np.array([[p.pose.position.x, p.pose.position.y] for _, _, p in estimates])
+        error = np.hypot(x[:, 0] - view.x[:, k], x[:, 1] - view.y[:, k])
+        # Dead reckoning from quantised encoder counts over 1 s: micrometres, and never zero after the start.
+        assert error.max() < 1e-4 and error[-1] > 0
+        assert [m.position_error_m for _, _, m in states] == pytest.approx(error.tolist(), abs=1e-12)
+        theta = np.array([m.theta_rad for _, _, m in states])
+        assert np.abs(np.remainder(theta - view.theta[:, k] + np.pi, 2 * np.pi) - np.pi).max() < 1e-3
+        assert [t for _, t, _ in states] == trace.wall_ns.tolist()  # publish time: when it was recorded
+        # The voltages it computed are what its CAN command carried, to the frame's 1 mV.
+        commands = lockstep.messages[f"/can/vcan{k}/MotorVoltageCmd"]
+        assert len(commands) == len(states)
+        for (_, _, state), (_, _, command) in zip(states, commands, strict=True):
+            assert state.tick == command.plant_tick
+            assert abs(state.right_v - command.voltage_right) <= 0.0005 + 1e-9
+            assert abs(state.left_v - command.voltage_left) <= 0.0005 + 1e-9
+            assert state.armed and command.enable == 1
+
+
+def test_firmware_errors_are_its_own_and_near_the_truths(lockstep: Export) -> None:
+    s = load_scenario(lockstep.run / "scenario.toml")
+    for spec in s.followers:
+        k = spec.index
+        errors = lockstep.messages[f"/robot{k}/firmware_errors"]
+        truth_errors = lockstep.messages[f"/formation/errors/robot{k}"]
+        assert [t for t, _, _ in errors] == [t for t, _, _ in truth_errors]
+        trace = read_trace(trace_path(lockstep.run, k))
+        assert [m.distance_error_m for _, _, m in errors] == trace.field("e_l_m").tolist()
+        assert all(m.parent_known and m.parent == spec.parent for _, _, m in errors)
+        for (_, _, mine), (_, _, true) in zip(errors, truth_errors, strict=True):
+            assert mine.truth_distance_error_m == true.distance_error_m
+            # Its estimate and the parent's state of the last exchange (up to 10 ticks old, extrapolated with
+            # its velocity) against the truth: millimetres while the fleet accelerates from rest.
+            assert abs(mine.distance_error_m - true.distance_error_m) < 5e-3
+            assert abs(mine.bearing_error_rad - true.bearing_error_rad) < 5e-3
+
+
+def _state_fields(state: Any) -> dict[str, Any]:
+    """A decoded NeighbourState's fields but its age (the two schemas' classes are not comparable as such)."""
+    fields = {f.name: v for f, v in state.ListFields() if f.name not in ("age_s", "timestamp")}
+    return {**fields, "timestamp": state.timestamp.ToNanoseconds()}
+
+
+def test_neighbour_states_are_what_their_senders_published(lockstep: Export) -> None:
+    """Every state a firmware was handed is, field for field, one its sender's trace says it published."""
+    n = load_scenario(lockstep.run / "scenario.toml").robot_count
+    published = {k: {m.stamp_ns: m for _, _, m in lockstep.messages[f"/robot{k}/published"]} for k in range(n)}
+    every = load_scenario(lockstep.run / "scenario.toml").exchange_every
+    for k in range(n):
+        messages = lockstep.messages[f"/robot{k}/neighbours"]
+        # Lockstep: a new set at tick 0 (the start states) and at each tick after an exchange tick.
+        assert [m.tick for _, _, m in messages] == [0, *range(1, len(_truth(lockstep.run)), every)]
+        compared = 0
+        for t_ns, _, message in messages:
+            assert sorted(st.robot for st in message.states) == [j for j in range(n) if j != k]
+            for state in message.states:
+                sent = published[state.robot][state.stamp_ns]
+                assert _state_fields(state) == _state_fields(sent)  # every field, bit for bit
+                assert state.age_s == pytest.approx((t_ns - state.stamp_ns) * 1e-9)
+                compared += 1
+        assert compared == (n - 1) * len(messages)
+
+
+def test_mavlink_channels_are_every_tlog_packet_at_its_tick(lockstep: Export) -> None:
+    """No ground station in this run: the vehicles' telemetry only, robot by robot, as mavutil reads the tlog."""
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(lockstep.run / "mavlink" / "from_vehicles.tlog"), dialect="common")
+    packets = []
+    while (msg := log.recv_match()) is not None:
+        packets.append(msg)
+    log.close()
+    assert packets and (lockstep.run / "mavlink" / "from_ground.tlog").stat().st_size == 0
+    n = load_scenario(lockstep.run / "scenario.toml").robot_count
+    total = 0
+    for k in range(n):
+        messages = lockstep.messages[f"/mavlink/robot{k}/out"]
+        mine = [m for m in packets if m.get_srcSystem() == k + 1]
+        assert [m.name for _, _, m in messages] == [m.get_type() for m in mine]
+        assert [m.raw for _, _, m in messages] == [bytes(m.get_msgbuf()).hex().upper() for m in mine]
+        assert [p for _, p, _ in messages] == [round(m._timestamp * 1e6) * 1000 for m in mine]
+        assert {m.direction for _, _, m in messages} == {"out"} and {m.sysid for _, _, m in messages} == {k + 1}
+        assert "HEARTBEAT" in {m.name for _, _, m in messages}
+        for t_ns, _, m in messages:
+            fields = json.loads(m.fields_json)
+            assert m.timestamp.ToNanoseconds() == t_ns == m.plant_tick * 2_000_000
+            if "time_boot_ms" in fields:  # simulated time at the tick it was sent: placed at or just after it
+                assert 0 <= t_ns * 1e-6 - fields["time_boot_ms"] <= 50.0, (m.name, t_ns, fields)
+        total += len(messages)
+    assert total == len(packets)
 
 
 def test_fast_candump_reader_matches_python_can(lockstep: Export, tmp_path: Path) -> None:
