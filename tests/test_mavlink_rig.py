@@ -230,3 +230,65 @@ def test_mavproxy_lists_the_vehicles_and_downloads_parameters(tmp_path: Path) ->
     assert proc.poll() is not None, f"MAVProxy (pid {proc.pid}) is still running"
     assert outcome.failure is None, outcome.failure
     assert found == {"vehicles": True, "params": True}, log_path.read_text()[-3000:]
+
+
+def test_mcap_export_has_every_mavlink_message_in_and_out_at_its_tick(tmp_path: Path, gcs) -> None:  # noqa: ANN001
+    """A ground station talks to the running rig; the run's MCAP holds each message both ways, as the tlogs
+    hold them (read with mavutil), on the simulated axis, and a reply after the command it answers."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from hil.mcap_export import write_mcap
+    from hil.rundir import write_run_directory
+
+    scenario = _scenario(gcs, 3.0)
+    mav = mavutil.mavlink
+
+    def script(s: Script) -> None:
+        s.recv("HEARTBEAT", lambda m: m.get_srcSystem() == 2)
+        s.gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)  # no target: broadcast
+        s.gcs.mav.param_set_send(2, 1, b"FORM_K3", 1.1, mav.MAV_PARAM_TYPE_REAL32)
+        s.echo = s.recv("PARAM_VALUE", lambda m: m.get_srcSystem() == 2 and m.param_id == "FORM_K3")
+        s.ack = _command(s, 3, mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+
+    s = Script(gcs, script)
+    outcome = run_rig(scenario, "lockstep", tmp_path, progress=False, on_started=lambda _ports: s.start())
+    s.join(30)
+    assert s.error is None, s.error
+    assert outcome.failure is None, outcome.failure
+    write_run_directory(outcome.record, tmp_path, plots=False, truth_written=True)
+    path = write_mcap(tmp_path, can=False)  # the CAN channels left out; their SYNC frames still place MAVLink
+
+    def tlog(name: str) -> list:
+        log = mavutil.mavlink_connection(str(tmp_path / "mavlink" / name), dialect="common")
+        found = []
+        while (m := log.recv_match()) is not None:
+            found.append(m)
+        log.close()
+        return found
+
+    sent_by_ground, sent_by_vehicles = tlog("from_ground.tlog"), tlog("from_vehicles.tlog")
+    messages: dict[str, list] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            if channel.topic.startswith("/mavlink/"):
+                assert schema.name == "formation_sil.MavlinkMessage"
+                messages.setdefault(channel.topic, []).append((message.log_time, decoded))
+    ground = [m for topic, ms in messages.items() if topic.endswith("/in") for m in ms]
+    vehicles = [m for topic, ms in messages.items() if topic.endswith("/out") for m in ms]
+    assert len(ground) == len(sent_by_ground) and len(vehicles) == len(sent_by_vehicles)
+    for topic, ms in messages.items():
+        assert [t for t, _ in ms] == sorted(t for t, _ in ms), topic
+    assert {m.name for _, m in messages["/mavlink/broadcast/in"]} == {"HEARTBEAT"}
+    (t_set, param_set), = [(t, m) for t, m in messages["/mavlink/robot1/in"] if m.name == "PARAM_SET"]
+    assert param_set.direction == "in" and param_set.sysid == 255 and param_set.target_system == 2
+    assert json.loads(param_set.fields_json)["param_id"] == "FORM_K3"
+    commands = [(t, m) for t, m in messages["/mavlink/robot2/in"] if m.name == "COMMAND_LONG"]
+    assert len(commands) == 1 and [m.get_type() for m in sent_by_ground].count("COMMAND_LONG") == 1
+    echo = [t for t, m in messages["/mavlink/robot1/out"] if m.name == "PARAM_VALUE"
+            and json.loads(m.fields_json)["param_id"] == "FORM_K3"]
+    assert echo and min(echo) >= t_set  # the reply sits at or after the command it answers
+    acks = [t for t, m in messages["/mavlink/robot2/out"] if m.name == "COMMAND_ACK"]
+    assert acks and min(acks) >= commands[0][0]
+    assert 0 < t_set < scenario.duration_s * 1e9 and all(m.plant_tick >= 0 for _, m in ground + vehicles)
