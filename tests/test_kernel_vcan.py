@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from can import Message
 from can_helpers import recv_n
+from replay_checks import check_replay_onto_socketcan
 
 import hil.launcher
 from hil.canbus import BusConfig, open_bus
@@ -27,6 +28,7 @@ from hil.launcher import RigOutcome, run_rig, use_kernel_can
 from hil.metrics import TruthView
 from hil.rundir import read_truth_csv
 from hil.scenario import Scenario, load_scenario
+from hil.tracelog import read_trace, trace_path
 from protocols.can_codec import DriverFault, DriverStatus, RobotCanCodec
 
 # Generous: in a guest one rig run, started by the first test that needs it, takes minutes.
@@ -168,3 +170,23 @@ def test_killed_followers_driver_zeroes_within_the_watchdog_and_says_so(rig: Rig
     # voltage still changes and is not the watchdog's zero (a firmware that stopped would show either).
     tail = view.u[-20:, 1, :]
     assert np.any(np.diff(tail, axis=0) != 0) and np.all(np.any(tail != 0.0, axis=1)), tail
+
+
+@pytest.mark.slow
+def test_killed_firmware_keeps_the_trace_of_every_tick_it_completed(rig: RigRun) -> None:
+    """SIGKILLed mid-run, robot 2 leaves a trace of every tick up to its last command (it records a tick
+    right after sending the tick's command frame: the kill may fall between the two)."""
+    commands = decode_log(rig.out / "can" / f"vcan{KILLED}.log", CODEC).counts["MotorVoltageCmd"]
+    trace = read_trace(trace_path(rig.out, KILLED))
+    assert trace.ticks.tolist() == list(range(len(trace.ticks)))
+    assert commands - 1 <= len(trace.ticks) <= commands, (commands, len(trace.ticks))
+    assert len(trace.ticks) >= round(KILL_AT_S / (rig.scenario.period_ns * 1e-9))
+    alive = read_trace(trace_path(rig.out, 1))
+    assert len(alive.ticks) == len(rig.truth) and alive.cut_short_bytes == 0
+
+
+@pytest.mark.slow
+def test_replay_of_the_rigs_candump_log_onto_kernel_vcan(rig: RigRun) -> None:
+    """``formation-sil replay --can socketcan`` plays the rig's vcan0 log onto the kernel's vcan0: a socket
+    there receives every frame, in order, at about the recorded pace (``replay_checks``)."""
+    check_replay_onto_socketcan(rig.out, "vcan0")
