@@ -37,6 +37,10 @@ __all__ = ["TRACE_DIR", "TraceError", "TraceWriter", "read_trace", "trace_path"]
 
 TRACE_DIR = "trace"
 _NAN = math.nan
+# The flags as plain ints: an IntFlag's "|" costs microseconds (enum machinery), an int's nanoseconds.
+_ARMED, _HOLD = int(TickFlags.ARMED), int(TickFlags.HOLD)
+_RIGHT_SATURATED, _LEFT_SATURATED = int(TickFlags.RIGHT_SATURATED), int(TickFlags.LEFT_SATURATED)
+_NEIGHBOUR_LOST = int(TickFlags.NEIGHBOUR_LOST)
 
 
 def trace_path(run_dir: Path, robot: int) -> Path:
@@ -76,10 +80,9 @@ class TraceWriter:
         own = core.own
         est, point = own.estimate, own.point
         errors = core.formation_errors()
-        flags = ((TickFlags.ARMED if core.armed else 0) | (TickFlags.HOLD if core.hold else 0)
-                 | (TickFlags.RIGHT_SATURATED if out.right_saturated else 0)
-                 | (TickFlags.LEFT_SATURATED if out.left_saturated else 0)
-                 | (TickFlags.NEIGHBOUR_LOST if core.lost_neighbours else 0))
+        flags = ((_ARMED if core.armed else 0) | (_HOLD if core.hold else 0)
+                 | (_RIGHT_SATURATED if out.right_saturated else 0) | (_LEFT_SATURATED if out.left_saturated else 0)
+                 | (_NEIGHBOUR_LOST if core.lost_neighbours else 0))
         record = encode_tick(tick, t_ns, wall_clock_ns(), flags, (
             est.x_m, est.y_m, est.theta_rad, est.v_right_rad_s, est.v_left_rad_s,
             point.hx_m, point.hy_m, point.hvx_m_s, point.hvy_m_s,

@@ -37,7 +37,8 @@ writes them (``hil.tracelog``).
 (2, [5], [[1.5, -1.5]])
 
 Exceptions: :class:`TraceError` (a ``ValueError``) for bytes that are not
-a trace (bad magic, unknown version or record type).
+a trace (bad magic, unknown version or record type, a neighbour payload
+that ``unpack_state`` refuses).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocols.neighbour import PAYLOAD_SIZE, NeighbourState, pack_state, unpack_state
+from protocols.neighbour import PAYLOAD_SIZE, SCHEMA_VERSION, NeighbourState, unpack_state
 
 __all__ = ["MAGIC", "TICK_FIELDS", "VERSION", "FirmwareTrace", "TickFlags", "TraceError", "decode_trace",
            "encode_header", "encode_neighbours", "encode_published", "encode_tick"]
@@ -61,6 +62,17 @@ _TICK = struct.Struct("<cBHIqq13d")
 _NEIGHBOURS = struct.Struct("<cBHI")
 _PUBLISHED = struct.Struct("<c3xI")
 _T, _N, _P = b"T", b"N", b"P"
+# The neighbour payload's layout (protocols.neighbour, version 1), packed here without pack_state's checks:
+# a state the firmware holds passed them on receipt (unpack_state) or was made by its own core, and the
+# checks cost tens of microseconds per state, per exchange.
+_STATE = struct.Struct("<BBHIq10d")
+if _STATE.size != PAYLOAD_SIZE:  # pragma: no cover - a new schema version changes both together
+    raise ImportError("protocols.firmware_trace: the neighbour payload layout changed")
+
+
+def _pack_state(s: NeighbourState) -> bytes:
+    return _STATE.pack(SCHEMA_VERSION, s.robot_id, int(s.status), s.tick, s.stamp_ns, s.x_m, s.y_m, s.theta_rad,
+                       s.hx_m, s.hy_m, s.hvx_m_s, s.hvy_m_s, s.omega_rad_s, s.frame_heading_rad, s.frame_rate_rad_s)
 
 TICK_FIELDS: tuple[str, ...] = ("x_m", "y_m", "theta_rad", "v_right_rad_s", "v_left_rad_s", "hx_m", "hy_m",
                                 "hvx_m_s", "hvy_m_s", "e_l_m", "e_phi_rad", "right_v", "left_v")
@@ -93,13 +105,13 @@ def encode_tick(tick: int, t_ns: int, wall_ns: int, flags: int, values: Sequence
 
 def encode_neighbours(tick: int, states: Iterable[NeighbourState]) -> bytes:
     """An 'N' record: the states handed to the firmware from ``tick`` on (at most 255)."""
-    payloads = [pack_state(s) for s in states]
+    payloads = [_pack_state(s) for s in states]
     return _NEIGHBOURS.pack(_N, len(payloads), 0, tick & 0xFFFF_FFFF) + b"".join(payloads)
 
 
 def encode_published(tick: int, state: NeighbourState) -> bytes:
     """A 'P' record: the state published after ``tick``."""
-    return _PUBLISHED.pack(_P, tick & 0xFFFF_FFFF) + pack_state(state)
+    return _PUBLISHED.pack(_P, tick & 0xFFFF_FFFF) + _pack_state(state)
 
 
 @dataclass(frozen=True)
@@ -168,8 +180,7 @@ def decode_trace(data: bytes) -> FirmwareTrace:
             end = offset + n_size + count * PAYLOAD_SIZE
             if end > size:
                 break
-            states = [unpack_state(bytes(view[at:at + PAYLOAD_SIZE]))
-                      for at in range(offset + n_size, end, PAYLOAD_SIZE)]
+            states = [_unpack(view, at) for at in range(offset + n_size, end, PAYLOAD_SIZE)]
             neighbours.append((tick, states))
             offset = end
         elif kind == _P:
@@ -177,7 +188,7 @@ def decode_trace(data: bytes) -> FirmwareTrace:
             if end > size:
                 break
             (_, tick) = _PUBLISHED.unpack_from(view, offset)
-            published.append((tick, unpack_state(bytes(view[offset + p_size:end]))))
+            published.append((tick, _unpack(view, offset + p_size)))
             offset = end
         else:
             raise TraceError(f"unknown record type {kind!r} at byte {offset}")
@@ -190,3 +201,10 @@ def decode_trace(data: bytes) -> FirmwareTrace:
         wall_ns=np.array([row[5] for row in ticks], dtype=np.int64),
         flags=np.array([row[1] for row in ticks], dtype=np.uint8),
         values=values, neighbours=neighbours, published=published, cut_short_bytes=size - offset)
+
+
+def _unpack(view: memoryview, at: int) -> NeighbourState:
+    try:
+        return unpack_state(bytes(view[at:at + PAYLOAD_SIZE]))
+    except ValueError as exc:
+        raise TraceError(f"byte {at}: {exc}") from None
