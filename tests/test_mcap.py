@@ -222,7 +222,7 @@ def test_scene_layout_and_attachments(lockstep: Export) -> None:
     text = json.dumps(layout["configById"])
     named = set(re.findall(r'"(/[A-Za-z0-9_/]+)', text))
     assert named and named <= set(lockstep.topics), named - set(lockstep.topics)
-    assert {"3D!fleet", "RawMessages!can"} <= set(layout["configById"])
+    assert {"3D!fleet", "RawMessages!can", "RawMessages!mavlink", "Plot!dead_reckoning"} <= set(layout["configById"])
     assert {"scenario.toml", "summary.json", "foxglove_layout.json", "can/bus_stats.json"} <= set(
         lockstep.attachments)
     assert lockstep.attachments["foxglove_layout.json"] == layout_path().read_bytes()
