@@ -114,11 +114,16 @@ def test_force_replaces_an_earlier_run_but_keeps_other_files(tmp_path) -> None: 
     (out / "can" / "vcan0.log").write_text("stale")
     (out / "timing.png").write_bytes(b"stale")
     (out / "my-notes.txt").write_text("keep me")
+    for stale in (out / "mavlink" / "from_ground.tlog", out / "trace" / "robot9.trace"):
+        stale.parent.mkdir(exist_ok=True)
+        stale.write_bytes(b"stale")
     assert main(["run", "--mode", "inprocess", "--duration", "0.5", "--out", str(out), "--quiet",
                  "--no-plots"]) == 2  # not empty
     assert main(["run", "--mode", "inprocess", "--duration", "0.5", "--out", str(out), "--quiet",
                  "--no-plots", "--force"]) == 0
     assert not (out / "can").exists() and not (out / "timing.png").exists()
+    assert not (out / "mavlink").exists() and not (out / "trace" / "robot9.trace").exists()
+    assert sorted(p.name for p in (out / "trace").iterdir()) == [f"robot{k}.trace" for k in range(5)]
     assert (out / "my-notes.txt").read_text() == "keep me"
     assert json.loads((out / "summary.json").read_text())["mode"] == "inprocess"
 
