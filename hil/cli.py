@@ -101,7 +101,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         check_inprocess(scenario)  # before anything is written
         _prepare_out(out, args.force)
 
-        record, failure, written = run_inprocess(scenario, progress=not args.quiet), None, False
+        record, failure, written = run_inprocess(scenario, progress=not args.quiet, trace_dir=out), None, False
         interrupted = 0
     else:
         from hil.launcher import RigError, RigSetupError, check_rig_faults, run_rig, use_kernel_can

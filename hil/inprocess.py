@@ -8,6 +8,11 @@ neighbour states pass through the same exchange schedule as in lockstep
 (at tick k a firmware holds the states published at the latest exchange
 tick before k). So a seed gives the same ground truth here and in the
 lockstep rig.
+
+With ``trace_dir`` (``formation-sil run --mode inprocess`` passes the run
+directory) every firmware's view of each tick is recorded as the rig's
+firmware record it (``hil.tracelog``: ``trace/robot<K>.trace``), so the
+MCAP export of an in-process run has the same firmware channels.
 """
 
 from __future__ import annotations
@@ -15,7 +20,9 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import deque
+from contextlib import ExitStack
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,6 +35,7 @@ from hil.faults import CanFaults, DriverFaultSchedule, NeighbourFaults
 from hil.fleet import build_plant, firmware_config
 from hil.progress import Progress
 from hil.scenario import RIG_ONLY_FAULTS, Scenario, ScenarioError
+from hil.tracelog import TraceWriter, trace_path
 from plant.simulator import truth_columns
 from protocols.neighbour import NeighbourState
 
@@ -96,15 +104,26 @@ def check_inprocess(scenario: Scenario) -> None:
                             "the rig's processes (--mode lockstep), not --mode inprocess")
 
 
-def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
-    """Run ``scenario`` to its end in this process.
+def run_inprocess(scenario: Scenario, progress: bool = True, trace_dir: Path | None = None) -> RunRecord:
+    """Run ``scenario`` to its end in this process; with ``trace_dir``, write each firmware's trace
+    into it (``trace_dir/trace/robot<K>.trace``, see ``hil.tracelog``).
 
     Raises
     ------
     ScenarioError
         If the scenario injects a fault that needs the rig's processes (``check_inprocess``).
+    OSError
+        If a trace file cannot be written.
     """
     check_inprocess(scenario)
+    with ExitStack() as stack:
+        traces = None if trace_dir is None else [
+            stack.enter_context(TraceWriter(trace_path(trace_dir, k), k, scenario.period_ns))
+            for k in range(scenario.robot_count)]
+        return _run(scenario, progress, traces)
+
+
+def _run(scenario: Scenario, progress: bool, traces: list[TraceWriter] | None) -> RunRecord:
     profile = driver_profile(scenario)
     codec = profile.codec()
     plant = build_plant(scenario)
@@ -122,6 +141,9 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
     ticks, period_ns, every = scenario.ticks, scenario.period_ns, scenario.exchange_every
     truth = np.empty((ticks, 1 + 9 * n))
     applied = np.zeros((n, 2))
+    if traces is not None:
+        for k, trace in enumerate(traces):
+            trace.published(0, published[k])
     bar = Progress(f"{scenario.name} [inprocess]", scenario.duration_s, enabled=progress)
     start = time.monotonic()
     for tick in range(ticks):
@@ -136,7 +158,8 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
                     frames[k].accept(arb_id, data)
                 feedback = frames[k].feedback()
                 assert feedback is not None  # both wheels were delivered (at tick 0, and held since)
-                out = cores[k].step(tick, t_s, feedback, published)
+                neighbours = published
+                out = cores[k].step(tick, t_s, feedback, neighbours)
                 for arb_id, data in frames[k].command_frames(out.right_v, out.left_v):
                     drivers[k].receive(arb_id, data, now_ns)
             else:
@@ -157,12 +180,17 @@ def run_inprocess(scenario: Scenario, progress: bool = True) -> RunRecord:
                 for arb_id, data in (command if can_faults is None else can_faults[k].to_driver(tick, command)):
                     drivers[k].receive(arb_id, data, now_ns)
             applied[k] = drivers[k].output(now_ns)
+            if traces is not None:
+                traces[k].tick(cores[k], tick, now_ns, out, neighbours)
         if tick % every == 0:
             # Exchange tick: the states reach the others for the next ticks (lockstep's schedule).
             states = {k: core.published_state() for k, core in enumerate(cores)}
             published.update(states)
             if exchange is not None:
                 exchange.publish(states)
+            if traces is not None:
+                for k, trace in enumerate(traces):
+                    trace.published(tick, published[k])
         plant.truth_row(applied, out=truth[tick])
         plant.step(applied)
         if tick % 500 == 0:

@@ -26,6 +26,7 @@ PURE = [
     ROOT / "protocols" / "vesc_codec.py",
     ROOT / "hil" / "driver_profiles.py",
     ROOT / "protocols" / "neighbour.py",
+    ROOT / "protocols" / "firmware_trace.py",
     ROOT / "hil" / "metrics.py",
     ROOT / "hil" / "busload.py",
     ROOT / "hil" / "faults.py",
