@@ -249,7 +249,9 @@ def test_mcap_export_has_every_mavlink_message_in_and_out_at_its_tick(tmp_path: 
     mav = mavutil.mavlink
 
     def script(s: Script) -> None:
-        s.recv("HEARTBEAT", lambda m: m.get_srcSystem() == 2)
+        # Half a second into the run, so the messages below are placed after tick 0 (a heartbeat
+        # may be out before the first SYNC).
+        s.recv("LOCAL_POSITION_NED", lambda m: m.get_srcSystem() == 2 and m.time_boot_ms > 500)
         s.gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)  # no target: broadcast
         s.gcs.mav.param_set_send(2, 1, b"FORM_K3", 1.1, mav.MAV_PARAM_TYPE_REAL32)
         s.echo = s.recv("PARAM_VALUE", lambda m: m.get_srcSystem() == 2 and m.param_id == "FORM_K3")

@@ -401,7 +401,12 @@ port, credentials, scenario_path, tokens = int(sys.argv[1]), sys.argv[2], Path(s
 scenario = load_scenario(scenario_path)
 start = FirmwareCore(firmware_config(scenario, 2)).initial_state()  # robot 2's true start state
 forged = dataclasses.replace(start, x_m=start.x_m + 0.25, hx_m=start.hx_m + 0.25)  # 0.25 m off
-payload = pack_state(forged)
+# Robot 2 standing there at every exchange tick of the run, not only at the start: whether the
+# first forgery beats robot 2's own start state is a race with the rig's start-up, but each later
+# one is out long before robot 2 reaches its tick (a robot keeps the first state of each stamp).
+every = scenario.exchange_every
+payloads = [pack_state(dataclasses.replace(forged, tick=t, stamp_ns=t * scenario.period_ns))
+            for t in range(0, scenario.ticks + 1, every)]
 cell = cell_of(forged.hx_m, forged.hy_m, scenario.bounds.l_max_m)
 keys = [state_key(2, c) for c in cells_around(cell, 1)]  # its cell and the eight around
 credential = None if credentials == "-" else load_credential(Path(credentials))
@@ -411,17 +416,19 @@ with open_client(port, credential=credential) as session:
     print("connected", flush=True)
     while not select.select([sys.stdin], [], [], 0.005)[0]:  # every 5 ms, until the test closes stdin
         for key in keys:
-            session.put(key, payload)
-            puts += 1
+            for payload in payloads:
+                session.put(key, payload)
+                puts += 1
 print("puts", puts, flush=True)
 """
 
 
 def _run_attacked(out: Path, secured: bool, started: list[subprocess.Popen[str]]) -> tuple[np.ndarray, int]:
-    """A 0.5 s lockstep run of the default scenario with the intruder publishing a forged start state
-    of robot 2 (0.25 m off; a robot keeps the first state of each stamp it gets) every 5 ms from
-    before the start: as robot 1 (its credentials) on the secured router, anonymously on the
-    unsecured one. Returns the run's truth.csv and how many puts the intruder made."""
+    """A 0.5 s lockstep run of the default scenario with the intruder publishing forged states of
+    robot 2 (standing 0.25 m off its start, stamped for every exchange tick of the run; a robot keeps
+    the first state of each stamp it gets) every 5 ms from before the start: as robot 1 (its
+    credentials) on the secured router, anonymously on the unsecured one. Returns the run's
+    truth.csv and how many puts the intruder made."""
     scenario = load_scenario().with_overrides(duration_s=0.5)
     ports_seen: list[RigPorts] = []
 

@@ -407,8 +407,11 @@ def run_process_group(command: Sequence[str], timeout_s: float) -> tuple[int | N
     ``returncode`` is None when the command was killed.
     """
     with tempfile.TemporaryFile() as stderr:
+        # vng runs virtme-run by name: the directory of this interpreter's scripts (the venv's bin,
+        # where pip put both) first on PATH, so an interpreter run without activating its venv works.
+        path = os.pathsep.join([os.path.dirname(sys.executable), os.environ.get("PATH", "/usr/bin:/bin")])
         proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=stderr,
-                                start_new_session=True)
+                                start_new_session=True, env={**os.environ, "PATH": path})
         timed_out = False
         try:
             proc.wait(timeout=timeout_s)
