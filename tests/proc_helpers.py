@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 from pathlib import Path
+
+import pytest
 
 _LISTEN = "0A"  # the TCP state LISTEN in /proc/net/tcp
 
@@ -57,3 +60,19 @@ def port_is_free(port: int) -> bool:
         except OSError:
             return False
     return True
+
+
+def assert_all_gone(pids: dict[str, int], timeout_s: float = 10.0) -> None:
+    """Fail (after killing it) if any process of ``pids`` (name -> pid, ones we started) is still
+    running ``timeout_s`` from now."""
+    deadline = time.monotonic() + timeout_s
+    for name, pid in pids.items():
+        while True:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            if time.monotonic() > deadline:
+                os.kill(pid, 9)
+                pytest.fail(f"{name} (pid {pid}) was left running")
+            time.sleep(0.05)

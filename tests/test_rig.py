@@ -7,14 +7,13 @@ is gone afterwards.
 
 from __future__ import annotations
 
-import os
 import threading
-import time
 from pathlib import Path
 
 import can
 import numpy as np
 import pytest
+from proc_helpers import assert_all_gone
 
 from hil.canlog import decode_log, read_candump
 from hil.inprocess import run_inprocess
@@ -29,24 +28,10 @@ pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 CODEC = RobotCanCodec.load_file()
 
 
-def _assert_all_gone(pids: dict[str, int]) -> None:
-    deadline = time.monotonic() + 10
-    for name, pid in pids.items():
-        while True:
-            try:
-                os.kill(pid, 0)
-            except ProcessLookupError:
-                break
-            if time.monotonic() > deadline:
-                os.kill(pid, 9)
-                pytest.fail(f"{name} (pid {pid}) was left running")
-            time.sleep(0.05)
-
-
 def test_lockstep_matches_inprocess_and_every_frame_decodes(tmp_path) -> None:  # noqa: ANN001
     s = load_scenario().with_overrides(duration_s=1.0)
     outcome = run_rig(s, "lockstep", tmp_path, progress=False)
-    _assert_all_gone(outcome.children)
+    assert_all_gone(outcome.children)
     assert outcome.failure is None, outcome.failure
     assert {"plant", "vcan_medium", "robot0", "robot4"} <= set(outcome.children)
     assert len(set(outcome.children.values())) == 7  # seven OS processes
@@ -70,7 +55,7 @@ def test_lockstep_matches_inprocess_and_every_frame_decodes(tmp_path) -> None:  
 def test_killed_follower_is_named_and_its_driver_zeroes_within_the_watchdog(tmp_path) -> None:  # noqa: ANN001
     s = load_scenario().with_overrides(duration_s=3.0)
     outcome = run_rig(s, "lockstep", tmp_path, progress=False, kill_robot_at=(3, 0.6))
-    _assert_all_gone(outcome.children)
+    assert_all_gone(outcome.children)
     assert outcome.failure is not None and "robot3" in outcome.failure
     assert str(outcome.children["robot3"]) in outcome.failure
     assert outcome.record is not None
@@ -124,7 +109,7 @@ def test_bad_frames_and_payloads_are_counted_and_change_nothing(tmp_path) -> Non
 
     outcome = run_rig(s, "lockstep", tmp_path, progress=False, on_started=inject)
     stop.set()
-    _assert_all_gone(outcome.children)
+    assert_all_gone(outcome.children)
     assert injected.wait(30)
     assert outcome.failure is None, outcome.failure
     assert outcome.record is not None
@@ -155,7 +140,7 @@ def test_spatial_subscriptions_receive_only_neighbours_and_stay_exact(tmp_path) 
     s = load_scenario(Path(__file__).parents[1] / "hil" / "scenarios" / "chain8.toml").with_overrides(duration_s=1.5)
     assert s.robot_count == 8 and s.bounds.l_max_m == 2.0
     outcome = run_rig(s, "lockstep", tmp_path, progress=False)
-    _assert_all_gone(outcome.children)
+    assert_all_gone(outcome.children)
     assert outcome.failure is None, outcome.failure
     assert outcome.record is not None
     reference = run_inprocess(s, progress=False)

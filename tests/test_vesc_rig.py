@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import time
 from collections import Counter
 
 import numpy as np
 import pytest
 from mcap.reader import SeekingReader
 from mcap_protobuf.decoder import DecoderFactory
+from proc_helpers import assert_all_gone
 
 from hil.canlog import decode_log, read_candump
 from hil.inprocess import run_inprocess
@@ -23,24 +22,10 @@ pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 CODEC = VescCanCodec.load_file()
 
 
-def _assert_all_gone(pids: dict[str, int]) -> None:
-    deadline = time.monotonic() + 10
-    for name, pid in pids.items():
-        while True:
-            try:
-                os.kill(pid, 0)
-            except ProcessLookupError:
-                break
-            if time.monotonic() > deadline:
-                os.kill(pid, 9)
-                pytest.fail(f"{name} (pid {pid}) was left running")
-            time.sleep(0.05)
-
-
 def test_vesc_lockstep_matches_inprocess_and_its_candump_logs_decode_with_the_vesc_dbc(tmp_path) -> None:  # noqa: ANN001
     s = load_scenario().with_overrides(duration_s=0.6, driver_profile="vesc")
     outcome = run_rig(s, "lockstep", tmp_path, progress=False)
-    _assert_all_gone(outcome.children)
+    assert_all_gone(outcome.children)
     assert outcome.failure is None, outcome.failure
     reference = run_inprocess(s, progress=False)
     assert outcome.record is not None
@@ -76,7 +61,7 @@ def test_vesc_lockstep_matches_inprocess_and_its_candump_logs_decode_with_the_ve
 def test_vesc_real_time_run_sends_and_decodes(tmp_path) -> None:  # noqa: ANN001
     s = load_scenario().with_overrides(duration_s=1.0, driver_profile="vesc")
     outcome = run_rig(s, "realtime", tmp_path, progress=False)
-    _assert_all_gone(outcome.children)
+    assert_all_gone(outcome.children)
     assert outcome.failure is None, outcome.failure
     assert outcome.record is not None
     assert all(r["bad_frames"] == 0 and r["non_finite_outputs"] == 0 for r in outcome.record.timing["robots"])
