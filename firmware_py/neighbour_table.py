@@ -41,7 +41,7 @@ HISTORY = 4  # states kept per robot (lockstep picks the one of the required exc
 
 Usable = Callable[[int, int, int], bool]
 """``usable(sender, stamp_ns, required_ns)``: whether a faulted receive path may use that state
-(``hil.faults.NeighbourFaults.usable``)."""
+(``runtime.faults.NeighbourFaults.usable``)."""
 
 
 class NeighbourTable:

@@ -15,7 +15,7 @@ subscriptions, see ``firmware_py.neighbour_table``) — and uses exactly those, 
 are deterministic. Real time: its own loop on absolute deadlines from
 the moment SYNC(0) arrives, using the latest feedback and neighbour states.
 Records its own view of every tick in ``trace/robot<k>.trace`` as it goes
-(``hil.tracelog``: estimate, formation errors, voltages, the neighbour
+(``runtime.tracelog``: estimate, formation errors, voltages, the neighbour
 states it was handed and the state it published), and writes
 ``timing/robot<k>.json`` at the end.
 """
@@ -42,18 +42,18 @@ from firmware_py.mavlink_port import UdpMavlinkPort
 from firmware_py.mavlink_vehicle import MavlinkConfig
 from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_ready
 from firmware_py.neighbour_table import NeighbourTable
-from hil.canbus import open_bus, quiet_socketcand_client_logs
-from hil.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns, thread_cpu_ns
-from hil.driver_profiles import driver_profile
-from hil.faults import CRASH_EXIT_CODE, CrashSchedule, NeighbourFaults
-from hil.fleet import firmware_config
-from hil.rigargs import RigArgs, StopRequest, parse_rig_args
-from hil.scenario import GAIN_KEYS, load_scenario
-from hil.timing import LatencyStats
-from hil.tracelog import TraceWriter, trace_path
-from hil.zenoh_setup import open_client
 from protocols.can_codec import Sync
 from protocols.neighbour import NeighbourState
+from runtime.canbus import open_bus, quiet_socketcand_client_logs
+from runtime.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns, thread_cpu_ns
+from runtime.driver_profiles import driver_profile
+from runtime.faults import CRASH_EXIT_CODE, CrashSchedule, NeighbourFaults
+from runtime.fleet import firmware_config
+from runtime.rigargs import RigArgs, StopRequest, parse_rig_args
+from runtime.scenario import GAIN_KEYS, load_scenario
+from runtime.timing import LatencyStats
+from runtime.tracelog import TraceWriter, trace_path
+from runtime.zenoh_setup import open_client
 
 NEIGHBOUR_WAIT_S = 5.0  # lockstep: a neighbour silent this long (wall) is given up as dead
 IDLE_EXIT_S = 10.0  # no SYNC this long beyond what the plant itself may wait: the plant is gone, stop
@@ -86,7 +86,7 @@ class FirmwareProcess:
         self.link = NeighbourLink(self.session, self.robot, reliable=args.mode == "lockstep",
                                   cell_size_m=self.scenario.bounds.l_max_m)
         self.presence = PresenceWatcher(self.session)
-        # Injected neighbour faults (hil.faults) filter what a pick may use; the link still carries every state.
+        # Injected neighbour faults (runtime.faults) filter what a pick may use; the link still carries every state.
         self.neighbour_faults = NeighbourFaults.for_robot(self.scenario, self.robot)
         self.neighbours = NeighbourTable(
             self.config.peer_ids, self.scenario.bounds.l_max_m,
@@ -125,7 +125,7 @@ class FirmwareProcess:
             self.ground.announce("Motor driver over-current: holding" if change else "Motor driver fault cleared",
                                  critical=change)
 
-    # ----- injected crash and restart (hil.faults.CrashSchedule) -----
+    # ----- injected crash and restart (runtime.faults.CrashSchedule) -----
     def _checkpoint_path(self) -> Path:
         return self.args.run_dir / "state" / f"robot{self.robot}.json"
 

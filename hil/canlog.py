@@ -33,9 +33,9 @@ from typing import Any, NamedTuple
 import can
 
 from hil.busload import BusLoadMeter
-from hil.clock import monotonic_ns
 from protocols.can_codec import CanCodecError, RobotCanCodec
 from protocols.vesc_codec import VescCanCodec
+from runtime.clock import monotonic_ns
 
 __all__ = ["KernelBusRecorder", "LogDecodeResult", "decode_log", "read_candump"]
 
@@ -84,7 +84,7 @@ class LogDecodeResult(NamedTuple):
 def decode_log(path: str | os.PathLike[str], codec: RobotCanCodec | VescCanCodec) -> LogDecodeResult:
     """Decode every frame of a log with ``codec``; count them by DBC message name.
 
-    ``codec`` is the run's driver profile's (``hil.driver_profiles``: ``robot.dbc``,
+    ``codec`` is the run's driver profile's (``runtime.driver_profiles``: ``robot.dbc``,
     ``vesc.dbc``). Decoding is the codec's strict one (length, CRC and range checked,
     and the id's format: 29-bit where the DBC says so, else 11-bit), so a frame counts
     as decodable only if the firmware would accept it. Unpack

@@ -28,8 +28,8 @@ from pathlib import Path
 
 from firmware_py.controllers import ControllerKind
 from hil.inprocess import RunRecord
-from hil.lifeline import Interrupted, interrupt_on_signals
-from hil.scenario import DRIVER_PROFILES, Scenario, ScenarioError, load_scenario, speed_warnings
+from runtime.lifeline import Interrupted, interrupt_on_signals
+from runtime.scenario import DRIVER_PROFILES, Scenario, ScenarioError, load_scenario, speed_warnings
 
 
 class UsageError(ValueError):
@@ -145,7 +145,7 @@ def _seeded(scenario: Scenario, start: int, count: int, kinds: list[ControllerKi
 
 def _first_seed(scenario: Scenario, args: argparse.Namespace) -> int:
     """The first seed of a many-seed command; every seed it runs checked against the scenario's range."""
-    from hil.scenario import check_seed
+    from runtime.scenario import check_seed
 
     if args.seeds < 1 or args.jobs < 1:
         raise UsageError(f"--seeds and --jobs must be at least 1, got --seeds {args.seeds} --jobs {args.jobs}")
@@ -193,7 +193,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 def _cmd_scenario(args: argparse.Namespace) -> int:
     if args.resolved is None:
-        print(resources.files("hil").joinpath("scenarios/default.toml").read_text(encoding="utf-8"), end="")
+        print(resources.files("runtime").joinpath("scenarios/default.toml").read_text(encoding="utf-8"), end="")
         return 0
     scenario = load_scenario(args.resolved or None)  # "" (no FILE): the default
     print(scenario.to_toml(), end="")

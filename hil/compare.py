@@ -21,7 +21,7 @@ import numpy as np
 from firmware_py.controllers import ControllerKind
 from hil.inprocess import run_inprocess
 from hil.metrics import SATURATION_GRACE_S, SETTLE_S, evaluate
-from hil.scenario import Scenario, parse_scenario
+from runtime.scenario import Scenario, parse_scenario
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """What a run injected and what its processes detected: ``summary.json``'s ``faults`` and its report section.
 
 Injected: the scenario's ``[[faults]]`` entries, and what the fault layer
-did (``hil.faults``: CAN frames lost, corrupted and delayed per bus and
+did (``runtime.faults``: CAN frames lost, corrupted and delayed per bus and
 direction; neighbour states hidden by loss or partition and delayed per
 receiver). Detected: what the firmware and drivers saw of it, from their
 own counters (frames refused by reason: bad CRC or length, out of
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from hil.scenario import Scenario
+from runtime.scenario import Scenario
 
 
 def injected(scenario: Scenario) -> list[dict[str, Any]]:

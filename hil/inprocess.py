@@ -11,7 +11,7 @@ lockstep rig.
 
 With ``trace_dir`` (``formation-sil run --mode inprocess`` passes the run
 directory) every firmware's view of each tick is recorded as the rig's
-firmware record it (``hil.tracelog``: ``trace/robot<K>.trace``), so the
+firmware record it (``runtime.tracelog``: ``trace/robot<K>.trace``), so the
 MCAP export of an in-process run has the same firmware channels.
 """
 
@@ -30,14 +30,14 @@ import numpy as np
 from firmware_py.driver_watch import DriverWatch
 from firmware_py.feedback_gate import FeedbackGate
 from firmware_py.firmware import FirmwareCore
-from hil.driver_profiles import driver_profile
-from hil.faults import CanFaults, DriverFaultSchedule, NeighbourFaults
-from hil.fleet import build_plant, firmware_config
 from hil.progress import Progress
-from hil.scenario import RIG_ONLY_FAULTS, Scenario, ScenarioError
-from hil.tracelog import TraceWriter, trace_path
 from plant.simulator import truth_columns
 from protocols.neighbour import NeighbourState
+from runtime.driver_profiles import driver_profile
+from runtime.faults import CanFaults, DriverFaultSchedule, NeighbourFaults
+from runtime.fleet import build_plant, firmware_config
+from runtime.scenario import RIG_ONLY_FAULTS, Scenario, ScenarioError
+from runtime.tracelog import TraceWriter, trace_path
 
 
 @dataclass
@@ -106,7 +106,7 @@ def check_inprocess(scenario: Scenario) -> None:
 
 def run_inprocess(scenario: Scenario, progress: bool = True, trace_dir: Path | None = None) -> RunRecord:
     """Run ``scenario`` to its end in this process; with ``trace_dir``, write each firmware's trace
-    into it (``trace_dir/trace/robot<K>.trace``, see ``hil.tracelog``).
+    into it (``trace_dir/trace/robot<K>.trace``, see ``runtime.tracelog``).
 
     Raises
     ------

@@ -6,8 +6,8 @@ robot, shows progress, and supervises: a process that dies ends the run
 with a message naming it (after a short grace period, so the plant's
 driver watchdog can be seen acting), everything else is stopped, logs are
 kept. Ctrl-C, SIGTERM and SIGHUP stop everything cleanly (the caller turns them into
-``Interrupted``: ``hil.lifeline.interrupt_on_signals``), and every child also ends by itself when
-the launcher dies, SIGKILL included (``hil.lifeline.Lifeline``). The run directory is the same as
+``Interrupted``: ``runtime.lifeline.interrupt_on_signals``), and every child also ends by itself when
+the launcher dies, SIGKILL included (``runtime.lifeline.Lifeline``). The run directory is the same as
 in-process, plus ``can/`` (one candump log per bus), ``logs/``,
 ``timing/``, ``trace/`` (each firmware's trace) and, with MAVLink on,
 ``mavlink/`` (the router's tlogs).
@@ -15,7 +15,7 @@ in-process, plus ``can/`` (one candump log per bus), ``logs/``,
 Zenoh security (on by default, ``zenoh_security``): the router requires a
 user and password of every session and enforces access control (each
 robot publishes only its own state and liveliness keys, the plant
-nothing; ``hil.zenoh_setup``). The credentials are made per run and
+nothing; ``runtime.zenoh_setup``). The credentials are made per run and
 written into a private temporary directory (mode 0700, files 0600), not
 into the run directory: users share and archive run directories, and a
 password there would outlive the run. The directory is removed when the
@@ -40,16 +40,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from hil.canbus import vcan_available
-from hil.faults import CRASH_EXIT_CODE, CrashSchedule
 from hil.inprocess import RunRecord
-from hil.lifeline import Interrupted, Lifeline
 from hil.mavlink_router import MavlinkRouter
 from hil.progress import Progress
-from hil.rigargs import COMMAND_TIMEOUT_S, READY_TIMEOUT_S, RigArgs
 from hil.rundir import read_truth_csv
-from hil.scenario import Scenario
-from hil.zenoh_setup import (
+from runtime.canbus import vcan_available
+from runtime.faults import CRASH_EXIT_CODE, CrashSchedule
+from runtime.lifeline import Interrupted, Lifeline
+from runtime.rigargs import COMMAND_TIMEOUT_S, READY_TIMEOUT_S, RigArgs
+from runtime.scenario import Scenario
+from runtime.zenoh_setup import (
     PLANT_PRINCIPAL,
     CredentialFiles,
     RigCredentials,

@@ -83,7 +83,7 @@ from firmware_py.mavlink_port import (
     require_loopback_host,
     require_udp_port,
 )
-from hil.clock import monotonic_ns, wall_clock_ns
+from runtime.clock import monotonic_ns, wall_clock_ns
 
 __all__ = ["DEFAULT_GROUND_PORT", "TLOG_FROM_GROUND", "TLOG_FROM_VEHICLES", "MavlinkRouter", "MavlinkRouterError",
            "RouterStats", "main"]

@@ -37,7 +37,7 @@ written in log-time order. Channels (``K`` a robot, ``I`` a follower,
 - ``/can/BUS/NAME`` (``formation_sil.dbc.NAME``), every frame that decodes as DBC message ``NAME``:
   one field per signal (and ``SIGNAL_label`` for signals with value names), generated from the DBC;
 
-each firmware's own view, from its trace (``trace/robotK.trace``, ``hil.tracelog``; rig and in-process
+each firmware's own view, from its trace (``trace/robotK.trace``, ``runtime.tracelog``; rig and in-process
 runs), at each tick's sample time:
 
 - ``/robotK/estimate`` (``foxglove.PoseInFrame``), every tick the firmware computed: its dead-reckoned pose;
@@ -124,15 +124,15 @@ from google.protobuf.message_factory import GetMessageClass
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from hil.driver_profiles import driver_profile
 from hil.mcap_writer import McapFile
 from hil.metrics import SETTLE_S, ZETA_BEARING_RAD, ZETA_DISTANCE_M, TruthView, frame_heading, pair_kinds
 from hil.rundir import RunDirectoryError, read_run_directory
-from hil.scenario import Scenario
-from hil.tracelog import TraceError, read_trace, trace_path
 from protocols.can_layout import CRC_SIGNAL, CanCodecError, MessageLayout, compile_message
 from protocols.firmware_trace import FirmwareTrace, TickFlags
 from protocols.neighbour import NeighbourState, NeighbourStatus
+from runtime.driver_profiles import driver_profile
+from runtime.scenario import Scenario
+from runtime.tracelog import TraceError, read_trace, trace_path
 
 __all__ = ["DEFAULT_NAME", "LAYOUT_RESOURCE", "SCENE_RATE_HZ", "layout_path", "main", "write_mcap"]
 

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from hil.driver_profiles import driver_profile
-from hil.scenario import Scenario
+from runtime.driver_profiles import driver_profile
+from runtime.scenario import Scenario
 
 SETTLE_S = 20.0  # objective (iii) is judged after this time
 ZETA_DISTANCE_M = 0.02

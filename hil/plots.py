@@ -13,10 +13,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from hil.driver_profiles import driver_profile  # noqa: E402
 from hil.metrics import SETTLE_S, TruthView, _wrap, frame_heading, pair_kinds  # noqa: E402
-from hil.scenario import Scenario  # noqa: E402
-from hil.timing import cpu_per_tick_us  # noqa: E402
+from runtime.driver_profiles import driver_profile  # noqa: E402
+from runtime.scenario import Scenario  # noqa: E402
+from runtime.timing import cpu_per_tick_us  # noqa: E402
 
 _SNAPSHOTS = 6
 

@@ -14,7 +14,7 @@ of its own channel's name:
   ...; see the README for creating them); a missing one is an error;
 - ``--can medium``: the userspace medium (:mod:`hil.vcan_medium`), through
   python-can's ``socketcand`` client as the rig's processes use it
-  (:class:`hil.canbus.BusConfig`): a running one at ``--host``/``--can-port``,
+  (:class:`runtime.canbus.BusConfig`): a running one at ``--host``/``--can-port``,
   or, without ``--can-port``, one started here for the replay (its port is
   printed; ``--wait`` seconds, default 3, leave time to attach listeners).
 
@@ -45,9 +45,9 @@ from pathlib import Path
 
 import can
 
-from hil.canbus import BusConfig, BusConfigError, open_bus, vcan_available
-from hil.lifeline import Interrupted, Lifeline, interrupt_on_signals
 from hil.vcan_medium import NonLoopbackHostError, check_loopback_host
+from runtime.canbus import BusConfig, BusConfigError, open_bus, vcan_available
+from runtime.lifeline import Interrupted, Lifeline, interrupt_on_signals
 
 __all__ = ["ReplayError", "ReplayStats", "bus_configs", "find_logs", "main", "paced", "replay"]
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import platform
 from importlib import metadata
 from pathlib import Path
@@ -24,9 +23,9 @@ import formation_sil_native
 from hil import fault_report
 from hil.inprocess import RunRecord
 from hil.metrics import evaluate
-from hil.scenario import Scenario, ScenarioError, load_scenario
-from hil.timing import cpu_per_tick_us
-from plant.simulator import truth_columns
+from runtime.scenario import Scenario, ScenarioError, load_scenario
+from runtime.timing import cpu_per_tick_us
+from runtime.truth_csv import RunDirectoryError, read_truth_csv, write_truth_csv
 
 _PACKAGES = ("formation-sil", "numpy", "scipy", "python-can", "cantools", "eclipse-zenoh",
              "pymavlink", "matplotlib")
@@ -42,10 +41,6 @@ _RIG_FILES = {"can": ("*.log", "bus_stats.json", "bus_stats.json.tmp*", ".medium
 COMPLETED = "completed"
 
 
-class RunDirectoryError(ValueError):
-    """A run directory, or one of its files, that cannot be read back (the message names the file)."""
-
-
 def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version()}
     for name in _PACKAGES:
@@ -54,78 +49,6 @@ def package_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             versions[name] = "not installed"
     return versions
-
-
-def write_truth_csv(path: Path, columns: list[str], truth: np.ndarray) -> None:
-    """``truth.csv``: a header, then one row per plant tick, full double precision.
-
-    Written to a temporary file first and renamed: a process stopped while
-    writing leaves no ``truth.csv`` or a whole one, never a truncated one.
-    """
-    header = ",".join(columns)
-    partial = path.with_name(f".{path.name}.partial")
-    np.savetxt(partial, truth, delimiter=",", header=header, comments="", fmt="%.17g")
-    os.replace(partial, path)
-
-
-def read_truth_csv(path: Path) -> tuple[list[str], np.ndarray]:
-    """Read ``truth.csv`` back: its columns and the (ticks, columns) table.
-
-    A header-only file gives a (0, columns) table (a rig run stopped before
-    its first tick); whether that is enough is the caller's decision.
-
-    Raises
-    ------
-    RunDirectoryError
-        If the file is missing, unreadable or empty, its header is not
-        ``t`` then 9 columns per robot, a row has the wrong number of
-        fields, a field is not a number, the last line is cut short (no
-        end of line: a truncated file) or the time does not increase.
-    """
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise RunDirectoryError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise RunDirectoryError(f"{path}: cannot be read: {exc}") from None
-    if not text:
-        raise RunDirectoryError(f"{path}: empty (not even a header)")
-    if not text.endswith("\n"):
-        last = text.count("\n") + 1
-        raise RunDirectoryError(f"{path} line {last}: cut short (no end of line); the file is truncated")
-    lines = text[:-1].split("\n")
-    columns = lines[0].split(",")
-    robots = (len(columns) - 1) // 9
-    if robots < 1 or columns != truth_columns(robots):
-        raise RunDirectoryError(f"{path} line 1: not a truth.csv header (t, then x0, y0, theta0, w0_r, w0_l, "
-                                f"i0_r, i0_l, u0_r, u0_l per robot); got {lines[0][:60]!r}")
-    for number, line in enumerate(lines[1:], 2):
-        fields = line.count(",") + 1
-        if fields != len(columns):
-            what = "an empty line" if not line else f"{fields} fields"
-            raise RunDirectoryError(f"{path} line {number}: {what}, expected {len(columns)} (the header's)")
-    if len(lines) == 1:
-        return columns, np.empty((0, len(columns)))
-    try:
-        truth = np.loadtxt(lines[1:], delimiter=",", ndmin=2)
-    except ValueError:
-        raise RunDirectoryError(_first_non_number(path, lines)) from None
-    back = np.flatnonzero(~(np.diff(truth[:, 0]) > 0))
-    if back.size:
-        row = int(back[0]) + 1
-        raise RunDirectoryError(f"{path} line {row + 2}: t = {float(truth[row, 0])!r} s does not follow "
-                                f"t = {float(truth[row - 1, 0])!r} s")
-    return columns, truth
-
-
-def _first_non_number(path: Path, lines: list[str]) -> str:
-    for number, line in enumerate(lines[1:], 2):
-        for k, field in enumerate(line.split(",")):
-            try:
-                float(field)
-            except ValueError:
-                return f"{path} line {number}: {field[:30]!r} is not a number (column {k + 1})"
-    return f"{path}: not a table of numbers"
 
 
 def _finite(obj: object) -> object:

@@ -81,7 +81,7 @@ from dataclasses import asdict, dataclass
 from typing import Any, cast
 
 from hil.busload import BusLoadMeter
-from hil.lifeline import follow_lifeline
+from runtime.lifeline import follow_lifeline
 
 __all__ = [
     "READY_PREFIX",

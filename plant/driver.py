@@ -86,7 +86,7 @@ class DriverPair:
         self._bad_command_pending = True
 
     def set_over_current(self, active: bool) -> None:
-        """An over-current fault (injected: ``hil.faults``): while active the drivers are off (zero
+        """An over-current fault (injected: ``runtime.faults``): while active the drivers are off (zero
         volts) and say so in their status (fault bit, state fault); it clears when the cause does."""
         if active and not self._over_current:
             self.over_current_trips += 1

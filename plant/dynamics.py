@@ -43,7 +43,7 @@ def _linear_part(params: RobotParams) -> np.ndarray:
 def zoh_matrices(f: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray]:
     """``Phi = exp(F T)`` and ``Gamma = int_0^T exp(F s) ds`` from one augmented exponential."""
     # Imported here, once per plant: scipy.linalg is 40% of the import time of every process that
-    # imports this module (each firmware does, through hil.fleet) and only the plant calls this.
+    # imports this module (each firmware does, through runtime.fleet) and only the plant calls this.
     from scipy.linalg import expm
 
     size = f.shape[0]

@@ -4,7 +4,7 @@
         --router-port 7447 --can-port 29536
 
 Lockstep (clock master): at tick k, for every robot, send the frames its
-drivers send on that tick (the scenario's driver profile, ``hil.driver_profiles``:
+drivers send on that tick (the scenario's driver profile, ``runtime.driver_profiles``:
 the reference drivers' two wheel feedback frames and, every 20 ms of simulated
 time, their status; a VESC's status messages at its rates), then SYNC(k); wait
 for every live robot's commands of tick k (the reference's voltage command, a
@@ -27,19 +27,19 @@ import can
 import numpy as np
 
 from firmware_py.neighbour_link import PresenceWatcher, wait_ready
-from hil.canbus import open_bus, quiet_socketcand_client_logs, send_batch
-from hil.clock import monotonic_ns, sleep_until_ns
-from hil.driver_profiles import driver_profile
-from hil.faults import CanFaults, CrashSchedule, DriverFaultSchedule
-from hil.fleet import build_plant
-from hil.rigargs import RigArgs, StopRequest, parse_rig_args
-from hil.rundir import write_truth_csv
-from hil.scenario import load_scenario
-from hil.timing import LatencyStats
-from hil.zenoh_setup import open_client
 from plant.simulator import truth_columns
 from protocols.can_codec import Sync, wrap_uint32
 from protocols.neighbour import ready_key_all
+from runtime.canbus import open_bus, quiet_socketcand_client_logs, send_batch
+from runtime.clock import monotonic_ns, sleep_until_ns
+from runtime.driver_profiles import driver_profile
+from runtime.faults import CanFaults, CrashSchedule, DriverFaultSchedule
+from runtime.fleet import build_plant
+from runtime.rigargs import RigArgs, StopRequest, parse_rig_args
+from runtime.scenario import load_scenario
+from runtime.timing import LatencyStats
+from runtime.truth_csv import write_truth_csv
+from runtime.zenoh_setup import open_client
 
 PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
 
@@ -96,7 +96,7 @@ class PlantRig:
                 driver.set_over_current(self.driver_faults.over_current(k, tick))
             frames = driver.tick_frames(tick, now_ns, counts[k], currents[k], speeds[k])
             if faults is not None:
-                frames = faults[k].to_firmware(tick, frames)  # SYNC is exempt (hil.faults)
+                frames = faults[k].to_firmware(tick, frames)  # SYNC is exempt (runtime.faults)
             batch = [_msg(arb, data, extended(arb)) for arb, data in frames]
             batch.append(sync)
             send_batch(bus, batch)

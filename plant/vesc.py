@@ -117,7 +117,7 @@ class VescPair:
         self.rejected_commands = 0
         self.watchdog_trips = 0  # command timeouts
         self.fault_events = 0
-        self.over_current_trips = 0  # injected over-currents (hil.faults)
+        self.over_current_trips = 0  # injected over-currents (runtime.faults)
         self._forced_over_current = False
 
     @property
@@ -165,7 +165,7 @@ class VescPair:
         return out[0], out[1]
 
     def set_over_current(self, active: bool) -> None:
-        """An injected over-current (``hil.faults``): while active both VESCs see their current beyond
+        """An injected over-current (``runtime.faults``): while active both VESCs see their current beyond
         ``l_abs_current_max`` and fault (``ABS_OVER_CURRENT``, motor released, commands ignored for the
         fault stop time after it ends)."""
         if active and not self._forced_over_current:

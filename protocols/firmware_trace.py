@@ -28,7 +28,7 @@ File layout (little-endian, no padding)::
 Within a tick the order is 'N' (if any), 'T', 'P' (if any). A file cut
 short (a firmware killed mid-write) ends in a partial record, which the
 reader drops and counts. Pure: bytes in, bytes out; the process layer
-writes them (``hil.tracelog``).
+writes them (``runtime.tracelog``).
 
 >>> head = encode_header(robot=2, period_ns=2_000_000)
 >>> rec = encode_tick(5, 10_000_000, 0, TickFlags.ARMED, (0.0,) * 11 + (1.5, -1.5))

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.scenario import load_scenario
+from runtime.scenario import load_scenario
 
 _MADE: dict[str, Path] = {}
 DURATION_S = 1.0

@@ -20,7 +20,6 @@ import pytest
 from can_helpers import recv_n
 
 from hil.busload import can_frame_bits
-from hil.canbus import quiet_socketcand_client_logs
 from hil.canlog import KernelBusRecorder, decode_log, read_candump
 from hil.vcan_medium import READY_PREFIX, VcanMedium
 from protocols.can_codec import (
@@ -33,6 +32,7 @@ from protocols.can_codec import (
     Wheel,
     WheelFeedback,
 )
+from runtime.canbus import quiet_socketcand_client_logs
 
 REPO = Path(__file__).resolve().parents[1]
 WAIT_S = 10.0

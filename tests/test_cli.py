@@ -98,7 +98,7 @@ def test_bad_options_exit_2_before_anything_runs_or_is_written(tmp_path, capsys)
 def test_socketcan_without_kernel_vcan_is_bad_input_and_writes_nothing(tmp_path, capsys) -> None:  # noqa: ANN001
     import pytest
 
-    from hil.canbus import vcan_available
+    from runtime.canbus import vcan_available
 
     if all(vcan_available(f"vcan{k}") for k in range(5)):
         pytest.skip("this kernel has vcan0..vcan4")

@@ -1,4 +1,4 @@
-"""Fixed-rate loops on absolute deadlines (hil.clock) and timing statistics (hil.timing).
+"""Fixed-rate loops on absolute deadlines (runtime.clock) and timing statistics (runtime.timing).
 
 Logic only, on a fake clock: nothing here asserts how precisely this machine sleeps.
 """
@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hil.clock import (
+from runtime.clock import (
     ClockError,
     CycleDecision,
     PeriodicLoop,
@@ -21,7 +21,7 @@ from hil.clock import (
     monotonic_ns,
     sleep_until_ns,
 )
-from hil.timing import JitterRecorder, LatencyStats, TimingError, period_jitter
+from runtime.timing import JitterRecorder, LatencyStats, TimingError, period_jitter
 
 P = 2_000_000  # 500 Hz [ns]
 
@@ -225,7 +225,7 @@ def test_period_jitter_and_recorder() -> None:
 
 
 def test_timing_is_pure() -> None:
-    tree = ast.parse((Path(__file__).resolve().parents[1] / "hil" / "timing.py").read_text(encoding="utf-8"))
+    tree = ast.parse((Path(__file__).resolve().parents[1] / "runtime" / "timing.py").read_text(encoding="utf-8"))
     imported = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
                 for alias in node.names}
     imported |= {node.module.split(".")[0] for node in ast.walk(tree)
@@ -234,7 +234,7 @@ def test_timing_is_pure() -> None:
 
 
 def test_cpu_per_tick_lists_the_processes_that_reported_a_figure() -> None:
-    from hil.timing import cpu_per_tick_us
+    from runtime.timing import cpu_per_tick_us
 
     timing = {"plant": {"ticks": 1000, "cpu_s": 0.8}, "medium": {"cpu_s": 0.5},
               "robots": [{"robot": 0, "cpu_s": 0.4}, {"robot": 1}], "launcher": {"cpu_s": 0.1}}

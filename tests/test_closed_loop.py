@@ -11,8 +11,8 @@ import pytest
 from hil.inprocess import run_inprocess
 from hil.metrics import evaluate
 from hil.rundir import read_truth_csv, write_run_directory
-from hil.scenario import load_scenario, parse_scenario
 from plant.simulator import truth_columns
+from runtime.scenario import load_scenario, parse_scenario
 
 
 def test_inprocess_runs_are_deterministic_and_seed_dependent() -> None:
@@ -82,7 +82,8 @@ def test_each_shipped_scenario_meets_every_objective(name: str) -> None:
     ``formation-sil run`` / ``montecarlo``, figures in the README)."""
     from pathlib import Path
 
-    s = load_scenario(Path(__file__).parents[1] / "hil" / "scenarios" / f"{name}.toml").with_overrides(duration_s=30.0)
+    shipped = Path(__file__).parents[1] / "runtime" / "scenarios" / f"{name}.toml"
+    s = load_scenario(shipped).with_overrides(duration_s=30.0)
     result = evaluate(s, run_inprocess(s, progress=False).truth)
     assert result["all_pass"], {k: v.get("pass") for k, v in result["objectives"].items()}
 
@@ -91,7 +92,7 @@ def _mirrored_wedge() -> str:
     """The default scenario with each follower started on its mirror partner's side, heading as the leader."""
     from importlib import resources
 
-    text = resources.files("hil").joinpath("scenarios/default.toml").read_text(encoding="utf-8")
+    text = resources.files("runtime").joinpath("scenarios/default.toml").read_text(encoding="utf-8")
     for old, new in (("[1.912, -0.248, 0.5]", "[3.707, -0.807, 1.5707963]"),
                      ("[3.642, -1.391, 2.0]", "[2.293, -0.807, 1.5707963]"),
                      ("[1.446, -1.416, -1.0]", "[3.448, -1.773, 1.5707963]"),

@@ -8,11 +8,11 @@ from pathlib import Path
 
 from firmware_py.controllers import ControllerKind
 from hil.compare import run_many
-from hil.scenario import load_scenario, parse_scenario
+from runtime.scenario import load_scenario, parse_scenario
 
 
 def test_a_non_default_resolved_scenario_round_trips_through_its_toml() -> None:
-    chain8 = load_scenario(Path(__file__).parents[1] / "hil" / "scenarios" / "chain8.toml")
+    chain8 = load_scenario(Path(__file__).parents[1] / "runtime" / "scenarios" / "chain8.toml")
     s = chain8.with_overrides(seed=4_000_000_000, controller="desai_lpsi", duration_s=1.25)
     assert parse_scenario(s.to_toml()) == s
 

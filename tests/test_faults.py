@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.faults import TO_DRIVER, TO_FIRMWARE, CanFaults, NeighbourFaults
 from hil.inprocess import RunRecord, run_inprocess
 from hil.metrics import FAULT_RECOVERY_S, SETTLE_S, formation_after_s
 from hil.rundir import build_summary, reevaluate_run_directory, report_text, write_run_directory
-from hil.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 from protocols.can_codec import CanCodecError, RobotCanCodec, VoltageCommand, Wheel, WheelFeedback
+from runtime.faults import TO_DRIVER, TO_FIRMWARE, CanFaults, NeighbourFaults
+from runtime.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 
 CODEC = RobotCanCodec.load_file()
 
@@ -69,7 +69,7 @@ duration_s = 0.2
 def _default_text() -> str:
     from importlib import resources
 
-    return resources.files("hil").joinpath("scenarios/default.toml").read_text(encoding="utf-8")
+    return resources.files("runtime").joinpath("scenarios/default.toml").read_text(encoding="utf-8")
 
 
 def _faulted(extra: str = FAULTS, duration_s: float = 1.2) -> Scenario:
@@ -251,7 +251,7 @@ CRASH = '\n[[faults]]\nkind = "crash"\ntarget = 4\nstart_s = 0.3\nduration_s = 0
 
 
 def test_crash_schedule_in_ticks() -> None:
-    from hil.faults import CrashSchedule
+    from runtime.faults import CrashSchedule
 
     restarted = CrashSchedule(_faulted(CRASH))
     assert restarted.of(4) is not None and restarted.of(3) is None
@@ -303,13 +303,13 @@ def test_crashed_firmware_is_restarted_and_rejoins_at_its_restart_tick(tmp_path)
 
 @pytest.mark.slow
 def test_the_shipped_faults_scenario_compressed_keeps_i_and_ii_throughout_and_iii_after() -> None:
-    """hil/scenarios/faults.toml's CAN loss, neighbour delay and partition, moved to 8-14 s (the
+    """runtime/scenarios/faults.toml's CAN loss, neighbour delay and partition, moved to 8-14 s (the
     partition 8-10 s) of a 30 s in-process run; its crash needs the rig (the restart test above)."""
     from dataclasses import replace
 
     from hil.metrics import evaluate
 
-    shipped = load_scenario(Path(__file__).parents[1] / "hil" / "scenarios" / "faults.toml")
+    shipped = load_scenario(Path(__file__).parents[1] / "runtime" / "scenarios" / "faults.toml")
     assert [f.kind for f in shipped.faults] == ["can_loss", "neighbour_delay", "partition", "crash"]
     loss, delay, partition, _crash = shipped.faults
     s = shipped.with_overrides(duration_s=30.0, faults=(

@@ -9,8 +9,8 @@ import pytest
 
 from firmware_py.firmware import FirmwareCore, WheelFeedbackSample
 from firmware_py.paths import WaypointPath
-from hil.fleet import firmware_config
-from hil.scenario import load_scenario
+from runtime.fleet import firmware_config
+from runtime.scenario import load_scenario
 
 SCENARIO = load_scenario()
 

@@ -1,4 +1,4 @@
-"""The firmware trace format (``protocols.firmware_trace``) and its writer (``hil.tracelog``)."""
+"""The firmware trace format (``protocols.firmware_trace``) and its writer (``runtime.tracelog``)."""
 
 from __future__ import annotations
 
@@ -14,9 +14,6 @@ from pathlib import Path
 import pytest
 
 from firmware_py.firmware import FirmwareCore, FirmwareOutput, WheelFeedbackSample
-from hil.fleet import firmware_config
-from hil.scenario import load_scenario
-from hil.tracelog import TraceWriter, read_trace, trace_path
 from protocols.firmware_trace import (
     TICK_FIELDS,
     TickFlags,
@@ -28,6 +25,9 @@ from protocols.firmware_trace import (
     encode_tick,
 )
 from protocols.neighbour import NeighbourState, NeighbourStatus
+from runtime.fleet import firmware_config
+from runtime.scenario import load_scenario
+from runtime.tracelog import TraceWriter, read_trace, trace_path
 
 
 def _state(robot: int, tick: int) -> NeighbourState:
@@ -92,7 +92,7 @@ def test_a_killed_writer_leaves_every_tick_it_wrote(tmp_path: Path) -> None:
     ready = tmp_path / "ready"
     script = textwrap.dedent(f"""
         import pathlib, time
-        from hil.tracelog import TraceWriter
+        from runtime.tracelog import TraceWriter
         from protocols.neighbour import NeighbourState, NeighbourStatus
         w = TraceWriter(pathlib.Path({str(path)!r}), 0, 2_000_000)
         for k in range(1000):

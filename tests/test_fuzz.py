@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import common as mav
 import hil.vcan_medium as vcan_medium
 import tools.fuzz as fuzz
 from firmware_py.mavlink_vehicle import MavlinkConfig, MavlinkVehicle, ParameterTable, ParamSpec
-from hil.scenario import ScenarioError, parse_scenario
+from runtime.scenario import ScenarioError, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT_RUN = {"can-robot": 3000, "can-vesc": 3000, "neighbour": 3000, "mavlink": 3000, "socketcand": 3000,
@@ -57,7 +57,7 @@ def test_short_run_finds_nothing_new(name: str) -> None:
 
 # --------------------------------------------------------------------------------- the known parser bugs
 
-_DEFAULT = (ROOT / "hil" / "scenarios" / "default.toml").read_text(encoding="utf-8")
+_DEFAULT = (ROOT / "runtime" / "scenarios" / "default.toml").read_text(encoding="utf-8")
 
 
 def test_deeply_nested_toml_is_a_scenario_error() -> None:
@@ -75,7 +75,7 @@ def test_integer_beyond_float_range_is_a_scenario_error() -> None:
         parse_scenario(_DEFAULT.replace("duration_s = 60.0", "duration_s = 1" + "0" * 309))
 
 
-_WAYPOINTS = (ROOT / "hil" / "scenarios" / "waypoints.toml").read_text(encoding="utf-8")
+_WAYPOINTS = (ROOT / "runtime" / "scenarios" / "waypoints.toml").read_text(encoding="utf-8")
 _LEGS = "waypoints_m = [[4.0, 1.0], [8.0, 0.0], [12.0, 1.5]]"
 
 
@@ -93,7 +93,7 @@ def test_far_waypoint_is_a_scenario_error() -> None:
 
 
 def test_a_designed_gain_outside_its_range_is_refused_at_load() -> None:
-    husky = (ROOT / "hil" / "scenarios" / "husky.toml").read_text(encoding="utf-8")
+    husky = (ROOT / "runtime" / "scenarios" / "husky.toml").read_text(encoding="utf-8")
     assert "inductance_h = 0.0008" in husky
     with pytest.raises(ScenarioError, match=r"'gains\.k4', designed from the \[robot\] constants.*set 'gains\.k4'"):
         parse_scenario(husky.replace("inductance_h = 0.0008", "inductance_h = 0.00008"))

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from firmware_py.law import DscGains, current_loop_pole
-from hil.gain_design import (
+from protocols.can_codec import RobotCanCodec
+from runtime.gain_design import (
     POLE_FRACTION,
     REFERENCE_GAINS,
     REFERENCE_ROBOT,
@@ -18,10 +19,9 @@ from hil.gain_design import (
     LoopScales,
     design_gains,
 )
-from hil.scenario import GAIN_KEYS, load_scenario, parse_scenario
-from protocols.can_codec import RobotCanCodec
+from runtime.scenario import GAIN_KEYS, load_scenario, parse_scenario
 
-SCENARIOS = Path(__file__).parents[1] / "hil" / "scenarios"
+SCENARIOS = Path(__file__).parents[1] / "runtime" / "scenarios"
 
 
 def test_the_reference_is_the_default_robot_and_keeps_its_gains_bit_for_bit() -> None:

@@ -14,8 +14,8 @@ import numpy as np
 
 from hil.inprocess import run_inprocess
 from hil.rundir import read_truth_csv, write_truth_csv
-from hil.scenario import load_scenario
 from plant.simulator import truth_columns
+from runtime.scenario import load_scenario
 
 GOLDEN = Path(__file__).with_name("golden") / "default_seed1_first_second.csv"
 

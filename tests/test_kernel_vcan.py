@@ -21,22 +21,22 @@ from can_helpers import recv_n
 from replay_checks import check_replay_onto_socketcan
 
 import hil.launcher
-from hil.canbus import BusConfig, open_bus
 from hil.canlog import decode_log, read_candump
 from hil.inprocess import RunRecord, run_inprocess
 from hil.launcher import RigOutcome, run_rig, use_kernel_can
 from hil.metrics import TruthView
 from hil.rundir import read_truth_csv
-from hil.scenario import Scenario, load_scenario
-from hil.tracelog import read_trace, trace_path
 from protocols.can_codec import DriverFault, DriverStatus, RobotCanCodec
+from runtime.canbus import BusConfig, open_bus
+from runtime.scenario import Scenario, load_scenario
+from runtime.tracelog import read_trace, trace_path
 
 # Generous: in a guest one rig run, started by the first test that needs it, takes minutes.
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(600)]
 CODEC = RobotCanCodec.load_file()
 # Three robots (the shipped swap scenario: a leader, two followers) and an early kill: in a guest
 # each process of the rig takes tens of seconds to start and each tick about half a second.
-SCENARIO_FILE = Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "swap.toml"
+SCENARIO_FILE = Path(__file__).resolve().parents[1] / "runtime" / "scenarios" / "swap.toml"
 ROBOTS = 3
 KILLED, KILL_AT_S = 2, 0.2
 READY_TIMEOUT_S = 900.0  # the rig's start-up barrier

@@ -27,10 +27,10 @@ from pymavlink import mavutil
 from firmware_py.ground_link import GAIN_PARAMETERS
 from hil.launcher import run_rig
 from hil.metrics import TruthView, evaluate
-from hil.scenario import load_scenario
+from runtime.scenario import load_scenario
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
-SWAP = Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "swap.toml"
+SWAP = Path(__file__).resolve().parents[1] / "runtime" / "scenarios" / "swap.toml"
 
 
 def _free_udp_port() -> int:

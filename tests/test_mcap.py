@@ -25,9 +25,9 @@ from hil.canlog import decode_log, read_candump
 from hil.mcap_export import DEFAULT_NAME, _read_log, layout_path, main, write_mcap
 from hil.metrics import TruthView
 from hil.rundir import RunDirectoryError, read_summary, read_truth_csv
-from hil.scenario import load_scenario
-from hil.tracelog import read_trace, trace_path
 from protocols.can_codec import RobotCanCodec
+from runtime.scenario import load_scenario
+from runtime.tracelog import read_trace, trace_path
 
 pytestmark = [pytest.mark.timeout(240)]
 CODEC = RobotCanCodec.load_file()

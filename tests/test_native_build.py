@@ -117,7 +117,7 @@ _DIGESTS = """
 import hashlib, formation_sil_native as n
 from firmware_py.controllers import ControllerKind
 from hil.inprocess import run_inprocess
-from hil.scenario import load_scenario
+from runtime.scenario import load_scenario
 print(n.status())
 for kind, seconds in ((ControllerKind.FUZZY_DSC, 3.0), (ControllerKind.DSC_NONADAPTIVE, 1.0),
                       (ControllerKind.DESAI_LPSI, 1.0)):

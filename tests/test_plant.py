@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from hil.scenario import load_scenario
 from plant.disturbance import DisturbanceBounds, FleetDisturbances
 from plant.dynamics import FleetDynamics
 from plant.model import RobotParams, draw_params
 from plant.sensors import CurrentSensorModel, EncoderModel
+from runtime.scenario import load_scenario
 
 NOMINAL = load_scenario().nominal
 

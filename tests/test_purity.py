@@ -24,12 +24,14 @@ PURE = [
     ROOT / "protocols" / "can_layout.py",
     ROOT / "protocols" / "can_codec.py",
     ROOT / "protocols" / "vesc_codec.py",
-    ROOT / "hil" / "driver_profiles.py",
+    ROOT / "runtime" / "driver_profiles.py",
     ROOT / "protocols" / "neighbour.py",
     ROOT / "protocols" / "firmware_trace.py",
     ROOT / "hil" / "metrics.py",
     ROOT / "hil" / "busload.py",
-    ROOT / "hil" / "faults.py",
+    ROOT / "runtime" / "faults.py",
+    ROOT / "runtime" / "fleet.py",
+    ROOT / "runtime" / "gain_design.py",
 ]
 
 
@@ -70,8 +72,9 @@ def test_pure_module_imports_no_io(path: Path) -> None:
     assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
 
 
-@pytest.mark.parametrize("package", ["firmware_py", "plant", "protocols"])
-def test_pure_packages_do_not_import_the_process_layer(package: str) -> None:
-    """firmware_py, plant and protocols never reach into hil (the launcher/recorder layer)."""
-    for path in _pure_files(package):
+@pytest.mark.parametrize("package", ["firmware_py", "plant", "protocols", "runtime"])
+def test_the_processes_do_not_need_the_rig(package: str) -> None:
+    """firmware_py, plant, protocols and runtime never reach into hil (the launcher/recorder
+    layer): a firmware or a plant runs on its own, against a real bus, without the rig."""
+    for path in sorted((ROOT / package).glob("*.py")):
         assert "hil" not in _imports(path), path

@@ -19,10 +19,10 @@ from proc_helpers import port_is_free
 from replay_checks import check_received, speed_for, start_replay
 from run_dirs import lockstep_run_dir
 
-from hil.canbus import BusConfig, open_bus, vcan_available
 from hil.canlog import read_candump
 from hil.replay import ReplayError, bus_configs, find_logs, main
 from hil.vcan_medium import VcanMedium
+from runtime.canbus import BusConfig, open_bus, vcan_available
 
 pytestmark = [pytest.mark.timeout(180)]
 

@@ -19,10 +19,10 @@ from hil.canlog import decode_log, read_candump
 from hil.inprocess import run_inprocess
 from hil.launcher import RigPorts, run_rig
 from hil.metrics import TruthView
-from hil.scenario import load_scenario
-from hil.zenoh_setup import load_credential, open_client
 from protocols.can_codec import DriverFault, DriverStatus, RobotCanCodec
 from protocols.neighbour import state_key
+from runtime.scenario import load_scenario
+from runtime.zenoh_setup import load_credential, open_client
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 CODEC = RobotCanCodec.load_file()
@@ -137,7 +137,8 @@ def _good_feedback() -> tuple[int, bytes]:
 def test_spatial_subscriptions_receive_only_neighbours_and_stay_exact(tmp_path) -> None:  # noqa: ANN001
     """Eight robots in a 12.6 m chain: each firmware receives only the states of robots within
     its 5x5 cells of L_max (and of its partners), and lockstep still equals in-process bit for bit."""
-    s = load_scenario(Path(__file__).parents[1] / "hil" / "scenarios" / "chain8.toml").with_overrides(duration_s=1.5)
+    chain8 = Path(__file__).parents[1] / "runtime" / "scenarios" / "chain8.toml"
+    s = load_scenario(chain8).with_overrides(duration_s=1.5)
     assert s.robot_count == 8 and s.bounds.l_max_m == 2.0
     outcome = run_rig(s, "lockstep", tmp_path, progress=False)
     assert_all_gone(outcome.children)

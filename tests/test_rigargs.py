@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.rigargs import READY_TIMEOUT_S, RigArgs, parse_rig_args
-from hil.zenoh_setup import RigCredentials, write_credentials
+from runtime.rigargs import READY_TIMEOUT_S, RigArgs, parse_rig_args
+from runtime.zenoh_setup import RigCredentials, write_credentials
 
 
 def test_rig_args_round_trip_through_the_command_line() -> None:

@@ -17,7 +17,7 @@ from hil.rundir import (
     write_run_directory,
     write_truth_csv,
 )
-from hil.scenario import load_scenario
+from runtime.scenario import load_scenario
 
 
 @pytest.fixture(scope="module")

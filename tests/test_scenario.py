@@ -7,7 +7,7 @@ import tomllib
 
 import pytest
 
-from hil.scenario import (
+from runtime.scenario import (
     _BASELINE,
     _DRIVERS,
     _FIRMWARE,
@@ -24,7 +24,7 @@ from hil.scenario import (
 def _default_text() -> str:
     from importlib import resources
 
-    return resources.files("hil").joinpath("scenarios/default.toml").read_text(encoding="utf-8")
+    return resources.files("runtime").joinpath("scenarios/default.toml").read_text(encoding="utf-8")
 
 
 def test_default_scenario_meets_the_issue() -> None:
@@ -198,10 +198,10 @@ def test_formations_that_contradict_their_constraints_are_refused(old: str, new:
 def test_shipped_scenarios_load_and_every_leader_path_kind_round_trips() -> None:
     from pathlib import Path
 
-    from hil.scenario import speed_warnings
+    from runtime.scenario import speed_warnings
 
     kinds = set()
-    for path in sorted((Path(__file__).parents[1] / "hil" / "scenarios").glob("*.toml")):
+    for path in sorted((Path(__file__).parents[1] / "runtime" / "scenarios").glob("*.toml")):
         s = load_scenario(path)
         kinds.add(tomllib.loads(s.to_toml())["leader_path"]["kind"])
         assert parse_scenario(s.to_toml()) == s, path.name
@@ -228,7 +228,7 @@ def test_leader_path_keys_are_those_of_its_kind(section: str, message: str) -> N
 
 
 def test_a_follower_asked_to_outrun_its_wheels_is_warned_about() -> None:
-    from hil.scenario import speed_warnings
+    from runtime.scenario import speed_warnings
 
     fast = _default_text().replace("speed_m_s = 0.3", "speed_m_s = 0.6")
     warnings = speed_warnings(parse_scenario(fast).with_overrides(bearing_frame="leader"))

@@ -2,7 +2,7 @@
 
 SIGINT (Ctrl-C), SIGTERM (kill, systemd, a CI timeout) and SIGHUP (a closed terminal) of the
 launcher: a clean stop, what ran kept, exit 128 + the signal. SIGKILL of the launcher: no handler
-runs, and every child ends by itself (the lifeline, ``hil/lifeline.py``). SIGKILL of the plant or of
+runs, and every child ends by itself (the lifeline, ``runtime/lifeline.py``). SIGKILL of the plant or of
 the CAN medium: the launcher names it, stops the rest and exits 3.
 """
 

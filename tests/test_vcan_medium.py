@@ -22,8 +22,8 @@ import pytest
 from can_helpers import recv_n
 
 from hil.busload import can_frame_bits
-from hil.canbus import BusConfig, BusConfigError, open_bus, quiet_socketcand_client_logs, vcan_available
 from hil.vcan_medium import READY_PREFIX, NonLoopbackHostError, VcanMedium, check_loopback_host
+from runtime.canbus import BusConfig, BusConfigError, open_bus, quiet_socketcand_client_logs, vcan_available
 
 REPO = Path(__file__).resolve().parents[1]
 WAIT_S = 10.0
@@ -340,7 +340,7 @@ def test_a_client_can_join_a_busy_channel(open_client) -> None:
 
 
 def test_send_batch_delivers_whole_and_in_order_and_corks_the_socketcand_socket(open_client) -> None:
-    from hil.canbus import send_batch
+    from runtime.canbus import send_batch
 
     a, b = open_client(), open_client()
     # send_batch corks python-can's own socket: it must still be where send_batch looks for it.

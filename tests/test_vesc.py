@@ -10,11 +10,11 @@ from firmware_py.estimator import TachometerOdometry
 from firmware_py.firmware import WheelFeedbackSample
 from firmware_py.geometry import DriveGeometry
 from firmware_py.vesc_frames import VescFirmwareFrames
-from hil.driver_profiles import PROFILES, driver_profile
-from hil.scenario import DRIVER_PROFILES, ScenarioError, load_scenario, parse_scenario
 from plant.vesc import VescConfig, VescFault, VescPair
 from protocols.can_codec import Sync, Wheel
 from protocols.vesc_codec import SetDuty, VescCanCodec, VescStatus, VescStatus4, VescStatus5
+from runtime.driver_profiles import PROFILES, driver_profile
+from runtime.scenario import DRIVER_PROFILES, ScenarioError, load_scenario, parse_scenario
 
 CODEC = VescCanCodec.load_file()
 MS = 1_000_000

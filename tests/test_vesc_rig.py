@@ -15,8 +15,8 @@ from hil.inprocess import run_inprocess
 from hil.launcher import run_rig
 from hil.mcap_export import write_mcap
 from hil.rundir import write_run_directory
-from hil.scenario import load_scenario
 from protocols.vesc_codec import VescCanCodec
+from runtime.scenario import load_scenario
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 CODEC = VescCanCodec.load_file()

@@ -16,8 +16,8 @@ import pytest
 import zenoh
 
 from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_ready, wait_ready
-from hil.zenoh_setup import ZenohRouter, client_config, open_client, router_config
 from protocols.neighbour import NeighbourState, NeighbourStatus, cells_around, pack_state, state_key
+from runtime.zenoh_setup import ZenohRouter, client_config, open_client, router_config
 
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[1]
@@ -215,7 +215,7 @@ CHILD = """
 import sys
 from dataclasses import replace
 from firmware_py.neighbour_link import NeighbourLink
-from hil.zenoh_setup import open_client
+from runtime.zenoh_setup import open_client
 with open_client(int(sys.argv[1])) as session, NeighbourLink(session, 9, reliable=True) as link:
     link.announce_ready((0, 9), 10.0)
     echoed = 0

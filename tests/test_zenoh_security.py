@@ -33,8 +33,18 @@ import zenoh
 from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, wait_ready
 from hil.launcher import RigPorts, run_rig
 from hil.rundir import read_truth_csv
-from hil.scenario import load_scenario
-from hil.zenoh_setup import (
+from protocols.neighbour import (
+    NeighbourState,
+    liveliness_key,
+    liveliness_key_all,
+    ready_key,
+    ready_key_all,
+    robot_id_from_key,
+    state_key,
+    state_key_all,
+)
+from runtime.scenario import load_scenario
+from runtime.zenoh_setup import (
     DICTIONARY_FILE_NAME,
     Credential,
     CredentialError,
@@ -47,16 +57,6 @@ from hil.zenoh_setup import (
     rig_access_control,
     router_config,
     write_credentials,
-)
-from protocols.neighbour import (
-    NeighbourState,
-    liveliness_key,
-    liveliness_key_all,
-    ready_key,
-    ready_key_all,
-    robot_id_from_key,
-    state_key,
-    state_key_all,
 )
 
 pytestmark = pytest.mark.timeout(120)
@@ -392,9 +392,9 @@ INTRUDER = r"""
 import dataclasses, select, sys
 from pathlib import Path
 from firmware_py.firmware import FirmwareCore
-from hil.fleet import firmware_config
-from hil.scenario import load_scenario
-from hil.zenoh_setup import load_credential, open_client
+from runtime.fleet import firmware_config
+from runtime.scenario import load_scenario
+from runtime.zenoh_setup import load_credential, open_client
 from protocols.neighbour import cell_of, cells_around, liveliness_key, pack_state, ready_key, state_key
 
 port, credentials, scenario_path, tokens = int(sys.argv[1]), sys.argv[2], Path(sys.argv[3]), sys.argv[4] == "tokens"

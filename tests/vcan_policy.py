@@ -1,6 +1,6 @@
 """Where the ``vcan``-marked tests run: on this kernel, in a kernel-vcan guest, or nowhere (skip).
 
-- This kernel has ``vcan0..vcan4`` (:func:`hil.canbus.vcan_available`): they
+- This kernel has ``vcan0..vcan4`` (:func:`runtime.canbus.vcan_available`): they
   run here, and ``tests/test_vcan_guest.py`` has nothing to do.
 - Else, where :mod:`tools.vcan_guest` can boot a guest: ``test_vcan_guest.py``
   runs ``tests/test_kernel_vcan.py`` in one guest, and here they skip with
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.canbus import vcan_available
+from runtime.canbus import vcan_available
 from tools.vcan_guest import guest_unavailable_reason
 
 INTERFACES = 5  # vcan0..vcan4, one per robot of the default scenario

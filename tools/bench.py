@@ -32,9 +32,9 @@ from firmware_py.can_frames import FirmwareFrames
 from firmware_py.controllers import ControllerKind
 from firmware_py.firmware import FirmwareCore, FirmwareOutput
 from hil.inprocess import run_inprocess
-from hil.scenario import Scenario, load_scenario
 from plant.driver import DriverPair
 from plant.simulator import PlantSimulator
+from runtime.scenario import Scenario, load_scenario
 
 TARGET_FACTOR = 10.0  # issue 2's in-process target
 

@@ -43,8 +43,8 @@ from pathlib import Path
 import formation_sil_native
 from hil.inprocess import run_inprocess
 from hil.launcher import RigOutcome, RigSetupError, run_rig, use_kernel_can
-from hil.scenario import Scenario, load_scenario
-from hil.timing import cpu_per_tick_us
+from runtime.scenario import Scenario, load_scenario
+from runtime.timing import cpu_per_tick_us
 from tools.bench_vcan import lockstep_can_floor
 
 

@@ -29,8 +29,8 @@ import sys
 import time
 
 from firmware_py.neighbour_link import NeighbourLink, wait_ready
-from hil.zenoh_setup import ZenohRouter, open_client
 from protocols.neighbour import NeighbourState, cells_around
+from runtime.zenoh_setup import ZenohRouter, open_client
 from tools.children import end_children, process_cpu_s, start_robot_processes
 
 CELL_M = 2.0

@@ -31,8 +31,8 @@ from collections.abc import Iterator
 
 import can
 
-from hil.canbus import BusConfig, open_bus, quiet_socketcand_client_logs
 from hil.vcan_medium import READY_PREFIX
+from runtime.canbus import BusConfig, open_bus, quiet_socketcand_client_logs
 
 SYNC_ID, FEEDBACK_IDS, VOLTAGE_ID, HELLO_ID, STOP_ID = 0x080, (0x200, 0x201), 0x100, 0x7F0, 0x7FF
 

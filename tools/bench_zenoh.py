@@ -31,8 +31,8 @@ import time
 import zenoh
 
 from firmware_py.neighbour_link import NeighbourLink, announce_ready, wait_ready
-from hil.zenoh_setup import ZenohRouter, open_client
 from protocols.neighbour import NeighbourState, liveliness_key, pack_state, state_key, state_key_all
+from runtime.zenoh_setup import ZenohRouter, open_client
 from tools.children import end_children, process_cpu_s, start_robot_processes
 
 WAIT_S = 10.0

@@ -126,7 +126,6 @@ from firmware_py.mavlink_vehicle import (
     SetMode,
 )
 from firmware_py.vesc_frames import VescFirmwareFrames
-from hil.scenario import ScenarioError, load_scenario, parse_scenario
 from hil.vcan_medium import RAW_HOLD_OFF_S, VcanMedium, _Client
 from plant.driver import DriverConfig, DriverPair
 from plant.vesc import VescConfig, VescPair
@@ -159,6 +158,7 @@ from protocols.neighbour import (
     unpack_state,
 )
 from protocols.vesc_codec import SetDuty, VescCanCodec, VescStatus, VescStatus4, VescStatus5
+from runtime.scenario import ScenarioError, load_scenario, parse_scenario
 
 __all__ = [
     "CAN_PROFILES",
@@ -185,7 +185,7 @@ __all__ = [
 
 T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[1]
-_PACKAGES = ("firmware_py", "plant", "protocols", "hil")
+_PACKAGES = ("firmware_py", "plant", "protocols", "runtime", "hil")
 # A frame of the project: its source path, or the relative one a mypyc-compiled module's frames carry.
 _PROJECT_DIRS = (*(str(ROOT / name) + os.sep for name in _PACKAGES), *(name + "/" for name in _PACKAGES))
 ACCEPTED = "accepted"
@@ -1219,12 +1219,12 @@ class ScenarioTarget(FuzzTarget[ScenarioInput]):
     """``parse_scenario`` / ``load_scenario`` of TOML mutants of the shipped scenarios."""
 
     name = "scenario"
-    covers = ("scenario loader: hil.scenario.parse_scenario of TOML text, load_scenario of a file (every "
-              "non-UTF-8 input and some others), mutants of hil/scenarios/*.toml and their resolved forms")
+    covers = ("scenario loader: runtime.scenario.parse_scenario of TOML text, load_scenario of a file (every "
+              "non-UTF-8 input and some others), mutants of runtime/scenarios/*.toml and their resolved forms")
     documented = ("ScenarioError",)
 
     def __init__(self) -> None:
-        folder = ROOT / "hil" / "scenarios"
+        folder = ROOT / "runtime" / "scenarios"
         shipped = [path.read_bytes() for path in sorted(folder.glob("*.toml"))]
         resolved = [parse_scenario(text.decode("utf-8")).to_toml().encode("utf-8") for text in shipped]
         uncommented = [self._uncomment(text) for text in shipped]

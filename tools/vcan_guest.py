@@ -41,7 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from xml.etree import ElementTree
 
-from hil.lifeline import Interrupted, interrupt_on_signals
+from runtime.lifeline import Interrupted, interrupt_on_signals
 
 __all__ = [
     "SCRIPT_NAME",

@@ -12,13 +12,13 @@ import numpy as np
 
 from firmware_py.baselines import PiGains
 from firmware_py.firmware import FirmwareConfig
-from hil.driver_profiles import driver_profile
-from hil.scenario import Scenario
 from plant.disturbance import FleetDisturbances
 from plant.driver import DriverConfig
 from plant.model import RobotParams, draw_params
 from plant.sensors import CurrentSensorModel, EncoderModel
 from plant.simulator import PlantSimulator
+from runtime.driver_profiles import driver_profile
+from runtime.scenario import Scenario
 
 
 def true_params(scenario: Scenario) -> list[RobotParams]:

@@ -26,9 +26,9 @@ from firmware_py.controllers import ControllerKind
 from firmware_py.geometry import DriveGeometry, offset_point
 from firmware_py.law import DscGains, FormationTarget, MotorNominal
 from firmware_py.paths import CirclePath, LeaderPath, LemniscatePath, LinePath, WaypointPath
-from hil.gain_design import LoopScales, resolve_gains
 from plant.disturbance import DisturbanceBounds
 from plant.model import RobotParams
+from runtime.gain_design import LoopScales, resolve_gains
 
 
 class ScenarioError(ValueError):
@@ -442,7 +442,7 @@ def _fault_raw(f: FaultSpec) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A fully resolved, validated scenario. See ``hil/scenarios/default.toml``."""
+    """A fully resolved, validated scenario. See ``runtime/scenarios/default.toml``."""
 
     name: str
     seed: int
@@ -918,7 +918,7 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         If the file cannot be read or is not UTF-8 text, or as ``parse_scenario``.
     """
     if path is None:
-        text = resources.files("hil").joinpath("scenarios/default.toml").read_text(encoding="utf-8")
+        text = resources.files("runtime").joinpath("scenarios/default.toml").read_text(encoding="utf-8")
         return parse_scenario(text, "default scenario")
     path = Path(path)
     try:

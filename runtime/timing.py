@@ -1,7 +1,7 @@
 """Timing statistics of the rig: latency and period-jitter samples, bounded memory.
 
 Pure code: numpy only, no clock and no I/O. Callers measure with
-:mod:`hil.clock` and pass integer nanoseconds in; summaries are in
+:mod:`runtime.clock` and pass integer nanoseconds in; summaries are in
 microseconds, ready for ``summary.json``.
 
 - :class:`LatencyStats`: integer ns samples (encoder-to-voltage latency,

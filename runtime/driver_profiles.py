@@ -29,11 +29,11 @@ from typing import Any
 
 from firmware_py.can_frames import FirmwareFrames
 from firmware_py.vesc_frames import VescFirmwareFrames
-from hil.scenario import Scenario
 from plant.driver import STATUS_PERIOD_S, DriverConfig, DriverPair
 from plant.vesc import VescConfig, VescPair
 from protocols.can_codec import RobotCanCodec
 from protocols.vesc_codec import VescCanCodec
+from runtime.scenario import Scenario
 
 Frame = tuple[int, bytes]
 

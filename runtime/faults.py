@@ -51,7 +51,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from hil.scenario import Scenario
+from runtime.scenario import Scenario
 
 Frame = tuple[int, bytes]
 

@@ -20,7 +20,6 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from firmware_py.firmware import FirmwareCore, FirmwareOutput
-from hil.clock import wall_clock_ns
 from protocols.firmware_trace import (
     FirmwareTrace,
     TickFlags,
@@ -32,6 +31,7 @@ from protocols.firmware_trace import (
     encode_tick,
 )
 from protocols.neighbour import NeighbourState
+from runtime.clock import wall_clock_ns
 
 __all__ = ["TRACE_DIR", "TraceError", "TraceWriter", "read_trace", "trace_path"]
 

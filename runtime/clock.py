@@ -20,7 +20,7 @@ MAVLink router's tlogs), which are set beside the candump logs' wall clock.
   catch-up cycles).
 - :class:`PeriodicLoop`: an iterator over cycles built on both, with an
   injectable clock and sleeper (tests use a fake clock) and a
-  :class:`hil.timing.JitterRecorder` of wake-up lateness and period jitter.
+  :class:`runtime.timing.JitterRecorder` of wake-up lateness and period jitter.
 
 A typical firmware run loop::
 
@@ -51,7 +51,7 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any, NamedTuple
 
-from hil.timing import DEFAULT_CAPACITY, JitterRecorder
+from runtime.timing import DEFAULT_CAPACITY, JitterRecorder
 
 __all__ = [
     "MAX_SPIN_NS",
@@ -238,7 +238,7 @@ class PeriodicLoop:
     max_cycles : int, optional
         Stop after this many cycles have run.
     capacity : int
-        Samples kept per timing statistic (see :class:`hil.timing.LatencyStats`).
+        Samples kept per timing statistic (see :class:`runtime.timing.LatencyStats`).
 
     Attributes
     ----------

@@ -14,9 +14,9 @@ import signal
 from dataclasses import dataclass
 from pathlib import Path
 
-from hil.canbus import BusConfig
-from hil.lifeline import follow_lifeline
-from hil.zenoh_setup import Credential, load_credential
+from runtime.canbus import BusConfig
+from runtime.lifeline import follow_lifeline
+from runtime.zenoh_setup import Credential, load_credential
 
 MODES = ("lockstep", "realtime")
 READY_TIMEOUT_S = 60.0  # start-up barrier: how long plant and firmware wait for every robot [s, wall]
@@ -39,7 +39,7 @@ class RigArgs:
     ready_timeout_s: float = READY_TIMEOUT_S  # longer where start-up is slow (an emulated guest: minutes)
     command_timeout_s: float = COMMAND_TIMEOUT_S  # longer where a tick can take seconds (an emulated guest)
     zenoh_credentials: Path | None = None  # this process's credentials file; None: a router without security
-    restart: bool = False  # a firmware restarted by the launcher after an injected crash (hil.faults)
+    restart: bool = False  # a firmware restarted by the launcher after an injected crash (runtime.faults)
 
     def bus_config(self, robot: int) -> BusConfig:
         """The bus of robot ``robot``: ``vcan{robot}`` on the medium, or a kernel SocketCAN interface."""
@@ -53,7 +53,7 @@ class RigArgs:
 
         Raises
         ------
-        hil.zenoh_setup.CredentialError
+        runtime.zenoh_setup.CredentialError
             If the file is missing, malformed or readable by others than its owner.
         """
         return None if self.zenoh_credentials is None else load_credential(self.zenoh_credentials)
@@ -112,7 +112,7 @@ def parse_rig_args(argv: list[str] | None, prog: str, needs_robot: bool) -> RigA
 
 class StopRequest:
     """SIGTERM/SIGINT ask a rig process's loop to finish its tick and write what it has; so does the
-    launcher's death (``hil.lifeline``: the process sends itself SIGTERM, and exits hard if that
+    launcher's death (``runtime.lifeline``: the process sends itself SIGTERM, and exits hard if that
     does not end it in time)."""
 
     requested = False
