@@ -269,15 +269,36 @@ def test_a_crash_needs_lockstep() -> None:
         check_rig_faults(_faulted(CRASH), "realtime")
 
 
+@pytest.fixture(scope="module")
+def crash_runs(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+    """The crash-and-restart scenario run twice in the lockstep rig (the same seed)."""
+    from hil.launcher import run_rig
+
+    s = _faulted(CRASH, duration_s=1.0)
+    return [(run_rig(s, "lockstep", out, progress=False), out)
+            for out in (tmp_path_factory.mktemp("crash_a"), tmp_path_factory.mktemp("crash_b"))]
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(240)
-def test_crashed_firmware_is_restarted_and_rejoins_at_its_restart_tick(tmp_path) -> None:  # noqa: ANN001
-    from hil.launcher import run_rig
+def test_a_crash_and_restart_is_deterministic_in_lockstep(crash_runs) -> None:  # noqa: ANN001
+    (first, first_dir), (second, second_dir) = crash_runs
+    assert first.failure is None and second.failure is None, (first.failure, second.failure)
+    assert np.array_equal(first.record.truth, second.record.truth)
+    assert (first_dir / "truth.csv").read_bytes() == (second_dir / "truth.csv").read_bytes()
+    plants = [json.loads((d / "timing" / "plant.json").read_text()) for d in (first_dir, second_dir)]
+    for key in ("rejoined_at_ticks", "missing_commands", "watchdog_trips"):
+        assert plants[0][key] == plants[1][key], key
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_crashed_firmware_is_restarted_and_rejoins_at_its_restart_tick(crash_runs) -> None:  # noqa: ANN001
     from hil.metrics import TruthView
     from hil.rundir import build_summary
 
-    s = _faulted(CRASH, duration_s=1.0)
-    outcome = run_rig(s, "lockstep", tmp_path, progress=False)
+    outcome, tmp_path = crash_runs[0]
+    s = outcome.record.scenario
     assert outcome.failure is None, outcome.failure
     assert outcome.restarts == [0, 0, 0, 0, 1] and "robot4-restart1" in outcome.children
     for pid in outcome.children.values():  # every process it started is gone, the restarted one too
@@ -299,6 +320,34 @@ def test_crashed_firmware_is_restarted_and_rejoins_at_its_restart_tick(tmp_path)
     assert est["tick"] == 140 and abs(est["pose"][0] - view.x[140, 4]) < 0.01
     detected = build_summary(outcome.record)["faults"]["detected"]
     assert detected["restarts"] == [0, 0, 0, 0, 1] and detected["watchdog_trips"][4] == 1
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_crashed_firmware_with_restart_never_stays_down_and_the_run_completes(tmp_path, crash_runs) -> None:  # noqa: ANN001
+    """restart = "never": the launcher leaves the crashed firmware down, its driver's watchdog holds
+    the robot at zero volts to the end, the others drive on, and the run completes (no failure).
+    Up to the restart tick it is the same run as the restarted one, bit for bit."""
+    from hil.launcher import run_rig
+    from hil.metrics import TruthView
+
+    s = _faulted(CRASH.replace('"on-failure"', '"never"'), duration_s=1.0)
+    outcome = run_rig(s, "lockstep", tmp_path, progress=False)
+    assert outcome.failure is None, outcome.failure
+    assert outcome.restarts == [0, 0, 0, 0, 0] and not any("restart" in name for name in outcome.children)
+    for pid in outcome.children.values():
+        with pytest.raises(ProcessLookupError):
+            __import__("os").kill(pid, 0)
+    plant = json.loads((tmp_path / "timing" / "plant.json").read_text())
+    assert plant["missing_commands"] == [0, 0, 0, 0, 350]  # ticks 150-499: down to the end
+    assert plant["watchdog_trips"] == [0, 0, 0, 0, 1] and plant["rejoined_at_ticks"] == []
+    view = TruthView.of(outcome.record.truth, s.robot_count)
+    assert np.all(view.u[175:, 4] == 0.0)  # zero volts from 50 ms after its last command, to the end
+    assert np.all(view.u[10:, :4] != 0.0)
+    assert not (tmp_path / "timing" / "robot4.json").exists()
+    assert json.loads((tmp_path / "timing" / "robot4_crashed.json").read_text())["ticks"] == 150
+    restarted, _ = crash_runs[0]
+    assert np.array_equal(outcome.record.truth[:300], restarted.record.truth[:300])
 
 
 @pytest.mark.slow

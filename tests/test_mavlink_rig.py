@@ -27,7 +27,8 @@ from pymavlink import mavutil
 from firmware_py.ground_link import GAIN_PARAMETERS
 from hil.launcher import run_rig
 from hil.metrics import TruthView, evaluate
-from runtime.scenario import load_scenario
+from hil.rundir import build_summary
+from runtime.scenario import load_scenario, parse_scenario
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 SWAP = Path(__file__).resolve().parents[1] / "runtime" / "scenarios" / "swap.toml"
@@ -78,6 +79,42 @@ class Script(threading.Thread):
             self.body(self)
         except BaseException as exc:  # reported by the test
             self.error = exc
+
+
+def test_ground_station_hears_a_driver_over_current_start_and_clear(tmp_path: Path, gcs) -> None:  # noqa: ANN001
+    """A driver over-current injected on robot 2 (system 3) of a rig run, seen from the ground: a
+    critical STATUSTEXT when it starts, SYS_STATUS with the motor outputs unhealthy while it lasts,
+    an info STATUSTEXT when it clears, and healthy again after; the other robots stay healthy."""
+    mav = mavutil.mavlink
+    fault = '\n[[faults]]\nkind = "driver_overcurrent"\ntarget = 2\nstart_s = 0.6\nduration_s = 1.0\n'
+    s0 = parse_scenario(SWAP.read_text(encoding="utf-8") + fault).with_overrides(duration_s=2.6)
+    scenario = s0.with_overrides(mavlink=dataclasses.replace(
+        s0.mavlink, ground_port=gcs.port.getsockname()[1], status_hz=10.0))
+    motors = mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+
+    def from_robot2(m) -> bool:  # noqa: ANN001
+        return m.get_srcSystem() == 3
+
+    def script(s: Script) -> None:
+        s.recv("SYS_STATUS", lambda m: from_robot2(m) and m.onboard_control_sensors_health & motors)
+        s.started = s.recv("STATUSTEXT", from_robot2)
+        s.during = s.recv("SYS_STATUS", from_robot2)
+        s.cleared = s.recv("STATUSTEXT", from_robot2)
+        s.after = s.recv("SYS_STATUS", from_robot2)
+
+    s = Script(gcs, script)
+    outcome = run_rig(scenario, "lockstep", tmp_path, progress=False, on_started=lambda _ports: s.start())
+    s.join(30)
+    assert s.error is None, s.error
+    assert outcome.failure is None, outcome.failure
+    assert (s.started.severity, s.started.text) == (mav.MAV_SEVERITY_CRITICAL, "Motor driver over-current: holding")
+    assert s.during.onboard_control_sensors_present & motors and not s.during.onboard_control_sensors_health & motors
+    assert (s.cleared.severity, s.cleared.text) == (mav.MAV_SEVERITY_INFO, "Motor driver fault cleared")
+    assert s.after.onboard_control_sensors_health & motors
+    others = [m for m in s.seen["SYS_STATUS"] if m.get_srcSystem() in (1, 2)]
+    assert others and all(m.onboard_control_sensors_health & motors for m in others)
+    assert not [m for m in s.seen.get("STATUSTEXT", []) if m.get_srcSystem() in (1, 2)]
+    assert build_summary(outcome.record)["faults"]["detected"]["over_current_holds"] == [0, 0, 1]
 
 
 def _command(s: Script, system: int, command: int, *params: float):  # noqa: ANN202
