@@ -27,6 +27,7 @@ from hil.launcher import RigOutcome, run_rig, use_kernel_can
 from hil.metrics import TruthView
 from hil.rundir import read_truth_csv
 from protocols.can_codec import DriverFault, DriverStatus, RobotCanCodec
+from protocols.vesc_codec import VescCanCodec
 from runtime.canbus import BusConfig, open_bus
 from runtime.scenario import Scenario, load_scenario
 from runtime.tracelog import read_trace, trace_path
@@ -34,6 +35,7 @@ from runtime.tracelog import read_trace, trace_path
 # Generous: in a guest one rig run, started by the first test that needs it, takes minutes.
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(600)]
 CODEC = RobotCanCodec.load_file()
+VESC_CODEC = VescCanCodec.load_file()
 # Three robots (the shipped swap scenario: a leader, two followers) and an early kill: in a guest
 # each process of the rig takes tens of seconds to start and each tick about half a second.
 SCENARIO_FILE = Path(__file__).resolve().parents[1] / "runtime" / "scenarios" / "swap.toml"
@@ -190,3 +192,26 @@ def test_replay_of_the_rigs_candump_log_onto_kernel_vcan(rig: RigRun) -> None:
     """``formation-sil replay --can socketcan`` plays the rig's vcan0 log onto the kernel's vcan0: a socket
     there receives every frame, in order, at about the recorded pace (``replay_checks``)."""
     check_replay_onto_socketcan(rig.out, "vcan0")
+
+
+@pytest.mark.slow
+def test_vesc_profile_on_kernel_vcan_matches_inprocess_and_decodes_with_the_vesc_dbc(tmp_path: Path) -> None:
+    """The VESC profile on socketcan: 29-bit duty commands and status frames on the kernel's vcan,
+    lockstep equal to in-process bit for bit, every frame of the candump logs decoded by vesc.dbc.
+    Short (0.1 s simulated, three robots): in a guest each tick takes a good part of a second."""
+    s = load_scenario(SCENARIO_FILE).with_overrides(duration_s=0.1, driver_profile="vesc")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(hil.launcher, "DEATH_GRACE_WALL_S", 300.0)
+        outcome = run_rig(s, "lockstep", tmp_path, progress=False, can="socketcan",
+                          ready_timeout_s=READY_TIMEOUT_S, command_timeout_s=COMMAND_TIMEOUT_S)
+    assert outcome.failure is None, outcome.failure
+    assert set(outcome.children) == {"plant", *(f"robot{k}" for k in range(ROBOTS))}  # no medium
+    assert outcome.record is not None
+    assert np.array_equal(outcome.record.truth, run_inprocess(s, progress=False).truth)
+    for k in range(ROBOTS):
+        log = tmp_path / "can" / f"vcan{k}.log"
+        result = decode_log(log, VESC_CODEC)
+        assert result.undecodable == 0, log
+        assert result.counts["VescSetDutyRight"] == result.counts["VescSetDutyLeft"] == s.ticks, result.counts
+        assert result.counts["VescStatusRight"] == result.counts["VescStatus5Left"] == s.ticks, result.counts
+        assert all(m.is_extended_id for m in read_candump(log) if m.arbitration_id != VESC_CODEC.ids.sync)
