@@ -220,6 +220,7 @@ class WaypointPath:
                  t_start_s: float, ramp_s: float = 2.0, samples_per_segment: int = 64,
                  stop_s: float | None = None) -> None:
         points: list[tuple[float, float]] = [(float(start[0]), float(start[1]))]
+        given: list[tuple[float, float]] = []
         owner: list[int] = []  # each given waypoint's index in points (a repeated one shares its twin's)
         for wp in waypoints:
             p = (float(wp[0]), float(wp[1]))
@@ -227,6 +228,7 @@ class WaypointPath:
                 raise ValueError(f"waypoint {wp!r} is not finite")
             if math.dist(p, points[-1]) > 1e-9:
                 points.append(p)
+            given.append(p)
             owner.append(len(points) - 1)
         if not waypoints:
             raise ValueError("a waypoint path needs at least one waypoint")
@@ -236,7 +238,7 @@ class WaypointPath:
             raise ValueError(f"stop_s must be >= 0 s, got {stop_s}")
         self.speed_m_s, self.ramp_s, self.t_start_s = float(speed_m_s), float(ramp_s), float(t_start_s)
         self.start = points[0]
-        self.waypoints = tuple(points[1:])
+        self.waypoints = tuple(given)  # as given, repeats included: what a scenario writes back
         self.stop_s = None if stop_s is None else float(stop_s)
         xs, ys = [points[0][0]], [points[0][1]]
         point_arc_m = [0.0]  # arc length at each of points

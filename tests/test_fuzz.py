@@ -81,10 +81,14 @@ _LEGS = "waypoints_m = [[4.0, 1.0], [8.0, 0.0], [12.0, 1.5]]"
 
 def test_waypoints_on_the_start_give_a_leader_that_stays_there() -> None:
     assert _LEGS in _WAYPOINTS and "stop_s = 3.0" in _WAYPOINTS  # with stops at every waypoint
-    path = parse_scenario(_WAYPOINTS.replace(_LEGS, "waypoints_m = [[0.0, 0.0], [0.0, 0.0]]")).path
+    s = parse_scenario(_WAYPOINTS.replace(_LEGS, "waypoints_m = [[0.0, 0.0], [0.0, 0.0]]"))
     for t in (0.0, 1.0, 5.0, 100.0):
-        sample = path.sample(t)
+        sample = s.path.sample(t)
         assert (sample.hx_m, sample.hy_m, sample.hvx_m_s, sample.hvy_m_s) == (0.0, 0.0, 0.0, 0.0)
+    # Its resolved scenario (the run's scenario.toml) keeps the waypoints as given and loads again
+    # (fuzz finding: it once wrote back the empty list the path kept, which the loader refuses).
+    again = parse_scenario(s.to_toml())
+    assert again.path.waypoints == ((0.0, 0.0), (0.0, 0.0)) and again.to_toml() == s.to_toml()
 
 
 def test_far_waypoint_is_a_scenario_error() -> None:
