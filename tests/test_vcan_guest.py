@@ -31,7 +31,7 @@ from tools.vcan_guest import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-GUEST_TIMEOUT_S = 900.0  # a hung guest is killed after this; a good run takes about 7 minutes here
+GUEST_TIMEOUT_S = 900.0  # a hung guest is killed after this; a good run takes 6-10 minutes here
 LOG_TAIL_CHARS = 6000
 
 
