@@ -49,6 +49,7 @@ from runtime.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns
 from runtime.driver_profiles import driver_profile
 from runtime.faults import CRASH_EXIT_CODE, CrashSchedule, NeighbourFaults
 from runtime.fleet import firmware_config
+from runtime.realtime import apply_or_exit
 from runtime.rigargs import RigArgs, StopRequest, parse_rig_args
 from runtime.scenario import GAIN_KEYS, load_scenario
 from runtime.timing import LatencyStats
@@ -452,6 +453,7 @@ class FirmwareProcess:
 def main(argv: list[str] | None = None) -> int:
     StopRequest.install()
     args = parse_rig_args(argv, "python -m firmware_py.process", needs_robot=True)
+    apply_or_exit(args.rt, f"robot {args.robot}")  # before any bus, session or thread is opened
     fw = FirmwareProcess(args)
     try:
         # Ready once this session sees every robot's link (their subscriptions are in place).

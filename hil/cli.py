@@ -94,8 +94,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     kill = _kill_spec(args.kill_robot, scenario) if args.kill_robot is not None else None
     record: RunRecord | None
     if args.mode == "inprocess":
-        if kill is not None or args.can != "auto":
-            raise UsageError("--kill-robot and --can need a rig mode (--mode lockstep or realtime)")
+        if kill is not None or args.can != "auto" or args.rt_policy != "none":
+            raise UsageError("--kill-robot, --can and --rt-policy need a rig mode (--mode lockstep or realtime)")
         from hil.inprocess import check_inprocess, run_inprocess
 
         check_inprocess(scenario)  # before anything is written
@@ -104,17 +104,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
         record, failure, written = run_inprocess(scenario, progress=not args.quiet, trace_dir=out), None, False
         interrupted = 0
     else:
-        from hil.launcher import RigError, RigSetupError, check_rig_faults, run_rig, use_kernel_can
+        from hil.launcher import RigError, RigSetupError, check_rig_faults, check_rt_policy, run_rig, use_kernel_can
 
         try:
             check_rig_faults(scenario, args.mode)
             use_kernel_can(args.can, scenario.robot_count)
+            check_rt_policy(args.rt_policy)  # refused: one line, exit 2, nothing started or written
         except RigSetupError as exc:
             raise UsageError(str(exc)) from None
         _prepare_out(out, args.force)
         try:
             outcome = run_rig(scenario, args.mode, out, progress=not args.quiet, can=args.can,
-                              kill_robot_at=kill)
+                              kill_robot_at=kill, rt_policy=args.rt_policy)
         except RigError as exc:
             print(f"formation-sil: {exc}", file=sys.stderr)
             return 3
@@ -244,6 +245,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--kill-robot", metavar="K@T",
                      help="fault injection (rig modes): kill robot K's firmware at simulated time T s, "
                           "0 <= T < duration")
+    run.add_argument("--rt-policy", choices=["none", "fifo"], default="none",
+                     help="rig modes: fifo runs the CAN medium, the plant and every firmware under SCHED_FIFO "
+                          "(medium and plant above the firmware), memory locked, medium and plant each on a CPU "
+                          "of its own; exits 2 where that is not permitted (needs CAP_SYS_NICE or ulimit -r, "
+                          "CAP_IPC_LOCK or ulimit -l). Default none: the kernel's default scheduling")
     run.add_argument("--seed", type=int, help="override the scenario seed")
     run.add_argument("--out", metavar="DIR", help="run directory (default runs/<name>-<mode>-<time>)")
     run.add_argument("--force", action="store_true", help="write into a non-empty --out")

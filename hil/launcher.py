@@ -25,6 +25,7 @@ run ends; each child is given the path of its own file only
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
@@ -47,6 +48,7 @@ from hil.rundir import read_truth_csv
 from runtime.canbus import vcan_available
 from runtime.faults import CRASH_EXIT_CODE, CrashSchedule
 from runtime.lifeline import Interrupted, Lifeline
+from runtime.realtime import RtError, RtSettings, observe, probe, rt_plan
 from runtime.rigargs import COMMAND_TIMEOUT_S, READY_TIMEOUT_S, RigArgs
 from runtime.scenario import Scenario
 from runtime.zenoh_setup import (
@@ -116,6 +118,7 @@ class RigOutcome:
     children: dict[str, int] = field(default_factory=dict)  # name -> pid
     mavlink_router: dict[str, Any] | None = None  # the router's counters
     restarts: list[int] = field(default_factory=list)  # per robot: firmware restarted after an injected crash
+    scheduling: dict[str, Any] | None = None  # --rt-policy: the plan, and each process's as seen while it ran
 
 
 def _spawn(name: str, argv: list[str], logs: Path, lifeline: Lifeline, stdout_pipe: bool = False) -> _Child:
@@ -150,12 +153,12 @@ def _stop_all(children: list[_Child], timeout_s: float = EXIT_TIMEOUT_S) -> None
         child.log.close()  # a second call (the outer stop) does nothing
 
 
-def _start_medium(run_dir: Path, logs: Path, lifeline: Lifeline) -> tuple[_Child, int]:
+def _start_medium(run_dir: Path, logs: Path, lifeline: Lifeline, rt: RtSettings | None = None) -> tuple[_Child, int]:
     ready = run_dir / "can" / ".medium-port"
     child = _spawn("vcan_medium", ["-m", "hil.vcan_medium", "--host", "127.0.0.1", "--port", "0",
                                    "--ready-file", str(ready), "--stats-file", str(run_dir / "can" / "bus_stats.json"),
                                    "--timing-file", str(run_dir / "timing" / "medium.json"),
-                                   "--log-dir", str(run_dir / "can")], logs, lifeline)
+                                   "--log-dir", str(run_dir / "can"), *(rt.to_argv() if rt else [])], logs, lifeline)
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if child.popen.poll() is not None:
@@ -202,11 +205,33 @@ def check_rig_faults(scenario: Scenario, mode: str) -> None:
                             "restarted firmware rejoins at its restart tick; real time has no such tick)")
 
 
+def check_rt_policy(policy: str) -> dict[str, RtSettings] | None:
+    """The real-time plan of ``--rt-policy`` (``runtime.realtime.rt_plan``), checked in a child
+    process like the rig's (same user, capabilities and limits) before anything starts.
+
+    Raises
+    ------
+    RigSetupError
+        One line: the policy is unknown, or not permitted here and why.
+    """
+    try:
+        plan = rt_plan(policy, os.cpu_count())
+    except RtError as exc:
+        raise RigSetupError(str(exc)) from None
+    if plan is None:
+        return None
+    strictest = max(plan.values(), key=lambda settings: settings.priority)  # the others need no more
+    refused = probe(RtSettings(strictest.priority, None, any(s.lock_memory for s in plan.values())))
+    if refused is not None:
+        raise RigSetupError(f"--rt-policy {policy} is not permitted here: {refused}")
+    return plan
+
+
 def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, can: str = "auto",
             kill_robot_at: tuple[int, float] | None = None,
             on_started: Callable[[RigPorts], None] | None = None,
             ready_timeout_s: float = READY_TIMEOUT_S, command_timeout_s: float = COMMAND_TIMEOUT_S,
-            zenoh_security: bool = True) -> RigOutcome:
+            zenoh_security: bool = True, rt_policy: str = "none") -> RigOutcome:
     """Run ``scenario`` as separate processes in ``mode`` (lockstep or realtime).
 
     ``can``: ``auto`` (kernel vcan if every ``vcanN`` exists, else the
@@ -222,12 +247,16 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     took longer than the default 2 s). ``zenoh_security``: the Zenoh router
     authenticates every session and enforces access control (see the module
     docstring); False only to measure what that costs (``tools.bench_rig``).
+    ``rt_policy``: ``none`` (the default scheduling) or ``fifo`` (``runtime.realtime``: the medium,
+    the plant and every firmware under SCHED_FIFO, memory locked, pinned where it helps); refused
+    before anything starts where it is not permitted (``RigSetupError``).
     """
     n = scenario.robot_count
     use_kernel = use_kernel_can(can, n)  # before anything is written
     if kill_robot_at is not None and not (0 <= kill_robot_at[0] < n and kill_robot_at[1] >= 0.0):
         raise RigSetupError(f"kill_robot_at needs a robot in 0..{n - 1} and a time >= 0 s, got {kill_robot_at}")
     check_rig_faults(scenario, mode)
+    plan = check_rt_policy(rt_policy)
     crashes = CrashSchedule(scenario)
     outcome_restarts = [0] * n
     for sub in ("can", "logs", "timing"):
@@ -257,7 +286,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             recorder = KernelBusRecorder([f"vcan{k}" for k in range(n)], out / "can")
             can_port = None
         else:
-            medium, can_port = _start_medium(out, logs, lifeline)
+            medium, can_port = _start_medium(out, logs, lifeline, plan["medium"] if plan else None)
             children.append(medium)
         if scenario.mavlink.enabled:
             # One router between every vehicle and the ground stations (rig.md, MAVLink routing).
@@ -275,11 +304,13 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                     own = credential_files.by_principal[principal] if credential_files else None
                     return RigArgs(**{**args.__dict__, **changes, "zenoh_credentials": own}).to_argv()
 
-                firmware = [_spawn(f"robot{k}", ["-m", "firmware_py.process", *argv_of(robot_principal(k), robot=k)],
+                fw_rt, plant_rt = (plan["firmware"], plan["plant"]) if plan else (None, None)
+                firmware = [_spawn(f"robot{k}", ["-m", "firmware_py.process",
+                                                 *argv_of(robot_principal(k), robot=k, rt=fw_rt)],
                                    logs, lifeline) for k in range(n)]
                 children.extend(firmware)
-                plant = _spawn("plant", ["-m", "plant.process", *argv_of(PLANT_PRINCIPAL)], logs, lifeline,
-                               stdout_pipe=True)
+                plant = _spawn("plant", ["-m", "plant.process", *argv_of(PLANT_PRINCIPAL, rt=plant_rt)], logs,
+                               lifeline, stdout_pipe=True)
                 children.append(plant)
                 outcome.children = {c.name: c.pid for c in children}
                 if on_started is not None:
@@ -296,14 +327,27 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                     """The launcher's supervision policy "on-failure": start the crashed firmware again."""
                     outcome_restarts[k] += 1
                     child = _spawn(f"robot{k}-restart{outcome_restarts[k]}",
-                                   ["-m", "firmware_py.process", *argv_of(robot_principal(k), robot=k, restart=True)],
+                                   ["-m", "firmware_py.process",
+                                    *argv_of(robot_principal(k), robot=k, restart=True, rt=fw_rt)],
                                    logs, lifeline)
                     children.append(child)
                     outcome.children[child.name] = child.pid
                     return child
 
+                def observe_scheduling() -> None:
+                    """Once the rig runs: how each process is scheduled (what --rt-policy did)."""
+                    seen: dict[str, Any] = {}
+                    for child in list(children):
+                        try:
+                            seen[child.name] = observe(child.pid)
+                        except (ProcessLookupError, PermissionError):
+                            seen[child.name] = None  # gone meanwhile
+                    outcome.scheduling = {"policy": rt_policy, "observed": seen,
+                                          "plan": None if plan is None else {
+                                              role: dataclasses.asdict(s) for role, s in plan.items()}}
+
                 outcome.failure = _supervise(scenario, plant, firmware, medium_children, lines, progress,
-                                             kill_robot_at, crashes, restart)
+                                             kill_robot_at, crashes, restart, on_running=observe_scheduling)
                 # Its routers (Zenoh, MAVLink) and the supervision, while the rig ran.
                 launcher_cpu_s = time.process_time() - cpu_start
             finally:
@@ -331,6 +375,9 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     if launcher_cpu_s is not None:
         (out / "timing").mkdir(exist_ok=True)
         (out / "timing" / "launcher.json").write_text(json.dumps({"cpu_s": launcher_cpu_s}) + "\n")
+    if outcome.scheduling is not None:
+        (out / "timing").mkdir(exist_ok=True)
+        (out / "timing" / "scheduling.json").write_text(json.dumps(outcome.scheduling, indent=2) + "\n")
     truth_path = out / "truth.csv"
     if truth_path.exists():
         columns, truth = read_truth_csv(truth_path)
@@ -351,12 +398,14 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
 
 def _supervise(scenario: Scenario, plant: _Child, firmware: list[_Child], others: list[_Child],
                lines: queue.Queue[str], show: bool, kill_robot_at: tuple[int, float] | None,
-               crashes: CrashSchedule | None = None, restart: Callable[[int], _Child] | None = None) -> str | None:
+               crashes: CrashSchedule | None = None, restart: Callable[[int], _Child] | None = None,
+               on_running: Callable[[], None] | None = None) -> str | None:
     """Follow the plant's progress; end the run when it is done or when a process dies.
 
     A firmware that exits with ``CRASH_EXIT_CODE`` where the scenario injects its crash is no
     failure: with ``restart = "on-failure"`` it is started again at once (``restart``), with
-    ``"never"`` it stays down (its driver's watchdog holds the robot)."""
+    ``"never"`` it stays down (its driver's watchdog holds the robot). ``on_running`` is called
+    once, at the plant's first progress line (every process past its start)."""
     crashed: set[int] = set()
     stays_down: set[str] = set()  # crashed firmware with restart = "never"
     bar = Progress(f"{scenario.name} [rig]", scenario.duration_s, enabled=show)
@@ -373,6 +422,8 @@ def _supervise(scenario: Scenario, plant: _Child, firmware: list[_Child], others
             line = ""
         if line.startswith("PROGRESS"):
             sim_t = float(line.split()[2])
+            if not started and on_running is not None:
+                on_running()
             started = True
             bar.update(sim_t)
         elif line in ("DONE", "STOPPED"):
@@ -428,7 +479,7 @@ def collect_timing(out: Path, scenario: Scenario) -> dict[str, Any]:
         if path.exists():
             robots.append(json.loads(path.read_text()))
     timing["robots"] = robots
-    for name in ("medium", "launcher"):  # CPU time while the rig ran (see tools.bench_rig)
+    for name in ("medium", "launcher", "scheduling"):  # CPU time while the rig ran (tools.bench_rig); --rt-policy
         path = out / "timing" / f"{name}.json"
         if path.exists():
             timing[name] = json.loads(path.read_text())

@@ -38,6 +38,7 @@ Run as a process::
 
     python -m hil.vcan_medium --host 127.0.0.1 --port 0 \\
         [--ready-file PATH] [--stats-file PATH] [--timing-file PATH] [--log-dir DIR]
+        [--rt-priority N [--rt-cpus LIST] [--rt-no-mlock]]
 
 It prints ``VCAN_MEDIUM_READY port=<port>`` once listening, and on SIGTERM or
 SIGINT stops and writes ``{channel: {frames, bits, load_fraction,
@@ -45,7 +46,8 @@ duration_s}}`` as JSON to ``--stats-file`` and its own CPU time while serving
 (``{"cpu_s", "wall_s"}``) to ``--timing-file``. The event loop is uvloop's
 where it is installed (about half the CPU per frame of asyncio's own loop,
 ``python -m tools.bench_vcan``), asyncio's otherwise. Or in-process, see
-:class:`VcanMedium`.
+:class:`VcanMedium`. ``--rt-priority N``: under SCHED_FIFO at priority N, memory
+locked, on ``--rt-cpus`` (``runtime.realtime``; ``formation-sil run --rt-policy fifo``).
 
 Bus logs (``--log-dir DIR``, or ``log_dir=``): every frame the medium receives
 on channel ``vcanN`` (the frames of that bus, whether or not another client
@@ -82,6 +84,7 @@ from typing import Any, cast
 
 from hil.busload import BusLoadMeter
 from runtime.lifeline import follow_lifeline
+from runtime.realtime import RtError, add_rt_arguments, apply_or_exit, rt_settings_from
 
 __all__ = [
     "READY_PREFIX",
@@ -859,6 +862,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--stats-file", help="write per-channel statistics (JSON) here on exit")
     parser.add_argument("--timing-file", help="write the medium's CPU and wall time while serving (JSON) here on exit")
     parser.add_argument("--log-dir", help="write a candump log of each channel to DIR/CHANNEL.log")
+    add_rt_arguments(parser)
     parser.add_argument(
         "--bitrate", type=int, default=DEFAULT_BITRATE, help="bit rate for the load figures [bit/s]"
     )
@@ -886,6 +890,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             os.makedirs(args.log_dir, exist_ok=True)
         except OSError as exc:
             parser.error(f"--log-dir {args.log_dir}: {exc}")
+    try:
+        rt = rt_settings_from(args)
+    except RtError as exc:
+        parser.error(str(exc))
+    apply_or_exit(rt, "vcan_medium")  # before the event loop and its threads start
     logging.basicConfig(
         level=args.log_level, stream=sys.stderr, format="vcan_medium %(levelname)s %(message)s"
     )

@@ -35,6 +35,7 @@ from runtime.clock import monotonic_ns, sleep_until_ns
 from runtime.driver_profiles import driver_profile
 from runtime.faults import CanFaults, CrashSchedule, DriverFaultSchedule
 from runtime.fleet import build_plant
+from runtime.realtime import apply_or_exit
 from runtime.rigargs import RigArgs, StopRequest, parse_rig_args
 from runtime.scenario import load_scenario
 from runtime.timing import LatencyStats
@@ -292,6 +293,7 @@ def _drain_commands(bus: can.BusABC, cmd_ids: frozenset[int]) -> list[tuple[int,
 def main(argv: list[str] | None = None) -> int:
     StopRequest.install()
     args = parse_rig_args(argv, "python -m plant.process", needs_robot=False)
+    apply_or_exit(args.rt, "plant")  # before any bus, session or thread is opened
     return run(args, command_timeout_s=args.command_timeout_s)
 
 

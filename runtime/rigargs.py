@@ -16,6 +16,7 @@ from pathlib import Path
 
 from runtime.canbus import BusConfig
 from runtime.lifeline import follow_lifeline
+from runtime.realtime import RtError, RtSettings, add_rt_arguments, rt_settings_from
 from runtime.zenoh_setup import Credential, load_credential
 
 MODES = ("lockstep", "realtime")
@@ -40,6 +41,7 @@ class RigArgs:
     command_timeout_s: float = COMMAND_TIMEOUT_S  # longer where a tick can take seconds (an emulated guest)
     zenoh_credentials: Path | None = None  # this process's credentials file; None: a router without security
     restart: bool = False  # a firmware restarted by the launcher after an injected crash (runtime.faults)
+    rt: RtSettings | None = None  # SCHED_FIFO priority, CPUs, memory lock (runtime.realtime); None: the default
 
     def bus_config(self, robot: int) -> BusConfig:
         """The bus of robot ``robot``: ``vcan{robot}`` on the medium, or a kernel SocketCAN interface."""
@@ -76,6 +78,8 @@ class RigArgs:
             argv += ["--zenoh-credentials", str(self.zenoh_credentials)]
         if self.restart:
             argv.append("--restart")
+        if self.rt is not None:
+            argv += self.rt.to_argv()
         return argv
 
 
@@ -99,7 +103,12 @@ def parse_rig_args(argv: list[str] | None, prog: str, needs_robot: bool) -> RigA
                         help="this process's Zenoh user and password (a JSON file of mode 0600)")
     parser.add_argument("--restart", action="store_true",
                         help="firmware restarted after an injected crash: resume from its checkpoint")
+    add_rt_arguments(parser)
     a = parser.parse_args(argv)
+    try:
+        rt = rt_settings_from(a)
+    except RtError as exc:
+        parser.error(str(exc))
     if a.can_interface == "socketcand" and a.can_port is None:
         parser.error("--can-port is required with --can-interface socketcand")
     for name in ("ready_timeout", "command_timeout"):
@@ -107,7 +116,7 @@ def parse_rig_args(argv: list[str] | None, prog: str, needs_robot: bool) -> RigA
             parser.error(f"--{name.replace('_', '-')} must be a positive number of seconds, got {getattr(a, name)}")
     return RigArgs(a.scenario, a.run_dir, a.mode, a.router_port, a.can_interface, a.can_port,
                    a.channel_prefix, a.robot, a.mavlink_port, a.ready_timeout, a.command_timeout,
-                   a.zenoh_credentials, a.restart)
+                   a.zenoh_credentials, a.restart, rt)
 
 
 class StopRequest:

@@ -1,0 +1,144 @@
+"""``--rt-policy fifo``: the rig's processes under SCHED_FIFO, memory locked; refused where not permitted.
+
+The refusals run the real command in a child that lacks the capability:
+``setpriv --bounding-set=-sys_nice`` (root without CAP_SYS_NICE, and
+RLIMIT_RTPRIO 0 here: SCHED_FIFO is EPERM) and ``-ipc_lock`` (mlockall
+beyond RLIMIT_MEMLOCK is refused). The permitted run needs this process to
+hold both (the sandbox runs as root), and is skipped where it does not.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from proc_helpers import assert_all_gone, processes_naming
+
+from hil.launcher import RigSetupError, check_rt_policy, run_rig
+from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, probe, rt_plan
+from runtime.rigargs import RigArgs, parse_rig_args
+from runtime.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _permitted() -> bool:
+    return probe(RtSettings(max(FIFO_PRIORITIES.values()))) is None
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+
+
+def _without(capability: str, argv: list[str]) -> subprocess.CompletedProcess[str]:
+    """``argv`` in a child whose capability bounding set lacks ``capability`` (so does everything it starts)."""
+    return subprocess.run(["setpriv", f"--bounding-set=-{capability}", *argv], capture_output=True, text=True,
+                          env=_env(), timeout=120, stdin=subprocess.DEVNULL, check=False)
+
+
+needs_setpriv = pytest.mark.skipif(shutil.which("setpriv") is None or not _permitted(),
+                                   reason="needs setpriv and a process that may use SCHED_FIFO to drop it from")
+
+
+def test_plan_puts_the_medium_and_plant_above_the_firmware_and_each_on_its_own_cpu() -> None:
+    assert rt_plan("none", 2) is None
+    plan = rt_plan("fifo", 2)
+    assert plan is not None
+    assert plan["medium"].priority > plan["plant"].priority > plan["firmware"].priority >= 1
+    assert max(s.priority for s in plan.values()) < 50  # below the kernel's threaded interrupts
+    assert plan["medium"].cpus == (1,) and plan["plant"].cpus == (0,) and plan["firmware"].cpus is None
+    assert all(s.lock_memory for s in plan.values())
+    single = rt_plan("fifo", 1)
+    assert single is not None and all(s.cpus is None for s in single.values())  # nothing to pin apart
+    with pytest.raises(RtError, match="--rt-policy"):
+        rt_plan("rr", 2)
+    with pytest.raises(RtError, match="1..99"):
+        RtSettings(0)
+
+
+def test_settings_travel_on_the_rig_processes_command_line() -> None:
+    base = RigArgs(Path("s.toml"), Path("run"), "realtime", 7447, "socketcan", None, "vcan", 2)
+    assert "--rt-priority" not in base.to_argv()
+    for rt in (RtSettings(40), RtSettings(44, (0,)), RtSettings(45, (1, 0), lock_memory=False)):
+        args = RigArgs(**{**base.__dict__, "rt": rt})
+        assert parse_rig_args(args.to_argv(), "test", needs_robot=True) == args
+    with pytest.raises(SystemExit):  # CPUs without a priority
+        parse_rig_args([*base.to_argv(), "--rt-cpus", "0"], "test", needs_robot=True)
+
+
+@needs_setpriv
+def test_refused_policy_is_one_line_exit_2_and_nothing_runs_or_is_written(tmp_path) -> None:  # noqa: ANN001
+    for capability, what in (("sys_nice", "SCHED_FIFO"), ("ipc_lock", "mlockall")):
+        out = tmp_path / f"run-{capability}"
+        done = _without(capability, [sys.executable, "-m", "hil.cli", "run", "--mode", "realtime", "--rt-policy",
+                                     "fifo", "--duration", "1", "--out", str(out), "--quiet", "--no-plots"])
+        assert done.returncode == 2, done.stderr
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("formation-sil: --rt-policy fifo is not permitted here")
+        assert what in lines[0]
+        assert not out.exists()  # nothing written
+        assert processes_naming(str(out)) == []  # nothing started
+    # the default scheduling needs no permission: the same child runs the rig (lockstep, briefly)
+    out = tmp_path / "run-default"
+    done = _without("sys_nice", [sys.executable, "-m", "hil.cli", "run", "--duration", "0.2", "--out", str(out),
+                                 "--quiet", "--no-plots"])
+    assert done.returncode == 0, done.stderr
+    assert (out / "truth.csv").is_file()
+
+
+@needs_setpriv
+def test_a_rig_process_refused_at_its_own_start_says_so_in_one_line_and_exits_2(tmp_path) -> None:  # noqa: ANN001
+    argv = RigArgs(tmp_path / "absent.toml", tmp_path, "realtime", 1, "socketcan", None, "vcan", None,
+                   rt=RtSettings(FIFO_PRIORITIES["plant"], (0,))).to_argv()
+    done = _without("sys_nice", [sys.executable, "-m", "plant.process", *argv])
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [
+        f"plant: SCHED_FIFO at priority {FIFO_PRIORITIES['plant']} refused (EPERM): needs CAP_SYS_NICE or "
+        f"RLIMIT_RTPRIO >= {FIFO_PRIORITIES['plant']} (ulimit -r; now 0)"]
+
+
+def test_launcher_refuses_an_unknown_policy_before_anything_runs(tmp_path) -> None:  # noqa: ANN001
+    with pytest.raises(RigSetupError, match="--rt-policy"):
+        run_rig(load_scenario().with_overrides(duration_s=0.2), "realtime", tmp_path / "run", rt_policy="deadline")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+@pytest.mark.skipif(not _permitted(), reason="SCHED_FIFO and mlockall are not permitted to this process")
+def test_fifo_policy_runs_every_rig_process_as_planned(tmp_path) -> None:  # noqa: ANN001
+    plan = check_rt_policy("fifo")
+    assert plan is not None
+    outcome = run_rig(load_scenario().with_overrides(duration_s=1.5), "realtime", tmp_path, progress=False,
+                      rt_policy="fifo")
+    assert_all_gone(outcome.children)
+    assert outcome.failure is None, outcome.failure
+    assert outcome.scheduling is not None and outcome.scheduling["policy"] == "fifo"
+    seen = outcome.scheduling["observed"]
+    roles = {"vcan_medium": "medium", "plant": "plant", **{f"robot{k}": "firmware" for k in range(5)}}
+    assert set(seen) == set(roles)
+    for name, role in roles.items():
+        settings = plan[role]
+        assert seen[name]["policy"] == "SCHED_FIFO", (name, seen[name])
+        assert seen[name]["priority"] == settings.priority
+        if settings.cpus is not None:
+            assert seen[name]["cpus"] == sorted(settings.cpus)
+        assert seen[name]["locked_kb"] > 0  # mlockall took
+    assert outcome.record is not None
+    assert outcome.record.timing["scheduling"]["observed"] == seen  # into summary.json's timing
+    # the launcher itself (its routers) kept the default scheduling
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_default_policy_is_recorded_as_the_kernels_default(tmp_path) -> None:  # noqa: ANN001
+    outcome = run_rig(load_scenario().with_overrides(duration_s=0.5), "lockstep", tmp_path, progress=False)
+    assert_all_gone(outcome.children)
+    assert outcome.failure is None, outcome.failure
+    assert outcome.scheduling is not None and outcome.scheduling["plan"] is None
+    assert {s["policy"] for s in outcome.scheduling["observed"].values() if s} == {"SCHED_OTHER"}
