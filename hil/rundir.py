@@ -23,6 +23,7 @@ import formation_sil_native
 from hil import fault_report
 from hil.inprocess import RunRecord
 from hil.metrics import evaluate
+from hil.timing_verdict import timing_verdict, verdict_lines
 from runtime.scenario import Scenario, ScenarioError, load_scenario
 from runtime.timing import cpu_per_tick_us
 from runtime.truth_csv import RunDirectoryError, read_truth_csv, write_truth_csv
@@ -105,6 +106,8 @@ def build_summary(record: RunRecord, ended: str = COMPLETED) -> dict[str, Any]:
         "stalls": result["stalls"],
         "plots": [],
         "timing": record.timing,
+        # real time: whether the rig kept its own deadlines, apart from the firmware's (hil.timing_verdict)
+        "timing_verdict": timing_verdict(record.timing, record.mode, s.period_ns),
         "firmware": record.firmware_stats,
         "versions": package_versions(),
         **({"faults": {"injected": fault_report.injected(s),
@@ -249,7 +252,7 @@ def read_run_directory(run: Path) -> tuple[Scenario, np.ndarray, dict[str, Any]]
 def reevaluate_run_directory(run: Path, plots: bool) -> dict[str, Any]:
     """Re-evaluate a run directory from its own ``truth.csv`` and ``scenario.toml``.
 
-    Rewrites ``summary.json`` (``objectives``, ``edges``, ``all_pass``,
+    Rewrites ``summary.json`` (``objectives``, ``edges``, ``all_pass``, ``timing_verdict``,
     ``geometry`` and ``plots``; timing and the rest are kept), ``report.md``
     and, with ``plots``, the plots. Without ``plots`` the plots already in
     the directory stay, as drawn before. Returns the summary.
@@ -277,6 +280,9 @@ def reevaluate_run_directory(run: Path, plots: bool) -> dict[str, Any]:
         "edges": result["edges"],
         "stalls": result["stalls"],
     })
+    timing = summary.get("timing")
+    fresh["timing_verdict"] = _finite(timing_verdict(timing if isinstance(timing, dict) else {}, str(summary["mode"]),
+                                                     scenario.period_ns))
     summary.update(fresh)
     if scenario.faults:  # what was detected stays as the run recorded it; the windows are judged again
         recorded = summary.get("faults")
@@ -356,6 +362,7 @@ def report_text(summary: dict[str, Any]) -> str:
     if summary.get("faults"):
         lines += fault_report.report_lines(summary["faults"])
     lines += _timing_lines(summary.get("timing") or {})
+    lines += verdict_lines(summary.get("timing_verdict"))
     plots = summary.get("plots") or []
     lines += ["", f"Plots: {', '.join(plots)}." if plots else "Plots: none written.", ""]
     return "\n".join(lines)

@@ -75,6 +75,7 @@ class PlantRig:
         self.physics_ns = 0
         self.done = 0
         self.late_ticks = 0
+        self.tick_lateness = LatencyStats()  # real time: a tick's start after its deadline
         self.physics = LatencyStats()  # sensing and integration, per tick
         self.can_send = LatencyStats()  # sending a tick's frames on every bus
         self.command_wait = LatencyStats()  # lockstep: waiting for every robot's command
@@ -181,6 +182,7 @@ class PlantRig:
             "rejected_commands": [d.rejected_commands for d in self.drivers],
             "sync_to_command_us": [s.summary() for s in self.latency],
             "physics_us": self.physics.summary(), "can_send_us": self.can_send.summary(),
+            "tick_lateness_us": self.tick_lateness.summary(),
             "command_wait_us": self.command_wait.summary(),
             "can_faults": None if self.can_faults is None else [f.stats.as_dict() for f in self.can_faults],
             "rejoined_at_ticks": self.rejoined,
@@ -256,7 +258,7 @@ def _realtime_ticks(rig: PlantRig, ticks: int, epoch_ns: int):  # noqa: ANN202
         deadline = epoch_ns + tick * rig.period_ns
         if monotonic_ns() > deadline + rig.period_ns:
             rig.late_ticks += 1
-        sleep_until_ns(deadline)
+        rig.tick_lateness.add(sleep_until_ns(deadline) - deadline)
         yield tick
 
 

@@ -29,6 +29,7 @@ PURE = [
     ROOT / "protocols" / "firmware_trace.py",
     ROOT / "hil" / "metrics.py",
     ROOT / "hil" / "busload.py",
+    ROOT / "hil" / "timing_verdict.py",
     ROOT / "runtime" / "faults.py",
     ROOT / "runtime" / "fleet.py",
     ROOT / "runtime" / "gain_design.py",

@@ -1,0 +1,108 @@
+"""The timing verdict: which side of a real-time run kept its deadlines, the rig's or the firmware's."""
+
+from __future__ import annotations
+
+import copy
+import json
+from typing import Any
+
+import pytest
+
+from hil.inprocess import RunRecord, run_inprocess
+from hil.rundir import reevaluate_run_directory, write_run_directory
+from hil.timing_verdict import timing_verdict, verdict_lines
+from runtime.scenario import load_scenario
+
+PERIOD_NS = 2_000_000  # 500 Hz: limits 500 us (T/4) and 1,000 us (T/2)
+
+
+def _timing(robots: int = 2) -> dict[str, Any]:
+    """A real-time run in which both sides kept every deadline."""
+    return {
+        "plant": {"ticks": 10_000, "late_ticks": 0, "tick_lateness_us": {"p99_us": 60.0},
+                  "can_send_us": {"p99_us": 310.0}, "missing_commands": [20] * robots},
+        "robots": [{"robot": k, "ticks": 10_000, "overruns": 10, "rig_late_feedback_cycles": 3,
+                    "wake_lateness_us": {"p99_us": 240.0}, "feedback_to_voltage_us": {"p99_us": 700.0}}
+                   for k in range(robots)],
+    }
+
+
+def _failed(verdict: dict[str, Any], side: str) -> list[str]:
+    return [c["name"] for c in verdict[side]["checks"] if c["pass"] is not True]
+
+
+def test_both_sides_kept_their_deadlines() -> None:
+    v = timing_verdict(_timing(), "realtime", PERIOD_NS)
+    assert v["applicable"] and v["rig"]["kept"] and v["firmware"]["kept"]
+    assert {c["side"] for c in v["rig"]["checks"]} == {"rig"}
+    assert len(v["firmware"]["checks"]) == 2 * 4 and len(v["rig"]["checks"]) == 3 + 2
+
+
+def test_a_late_plant_and_late_feedback_are_the_rigs_misses_not_the_firmwares() -> None:
+    timing = _timing()
+    timing["plant"]["tick_lateness_us"]["p99_us"] = 501.0  # just over T/4
+    timing["robots"][1]["rig_late_feedback_cycles"] = 11  # 0.11 % > 0.1 %
+    v = timing_verdict(timing, "realtime", PERIOD_NS)
+    assert not v["rig"]["kept"] and v["firmware"]["kept"]
+    assert _failed(v, "rig") == ["plant tick lateness p99", "robot 1 feedback delivered late"]
+    text = "\n".join(verdict_lines(v))
+    assert "The rig (plant, CAN medium, scheduling) **missed**: 2 of 5 checks; its misses are the rig's" in text
+    assert "plant tick lateness p99: 501 us (limit 500 us)" in text
+    assert "The firmware **kept its deadlines**" in text
+
+
+def test_firmware_overruns_latency_and_missing_commands_are_the_firmwares() -> None:
+    timing = _timing()
+    timing["robots"][0]["overruns"] = 51  # 0.51 % > 0.5 %
+    timing["robots"][1]["feedback_to_voltage_us"]["p99_us"] = 1_200.0  # > T/2
+    timing["plant"]["missing_commands"] = [20, 101]  # robot 1: 1.01 % of plant ticks > 1 %
+    v = timing_verdict(timing, "realtime", PERIOD_NS)
+    assert v["rig"]["kept"] and not v["firmware"]["kept"]
+    assert _failed(v, "firmware") == ["robot 0 overruns", "robot 1 feedback to voltage p99",
+                                      "robot 1: plant ticks without a new command"]
+    assert "its misses are the firmware's own (the rig kept its side)" in "\n".join(verdict_lines(v))
+
+
+def test_limits_scale_with_the_period() -> None:
+    timing = _timing()
+    timing["robots"][0]["wake_lateness_us"]["p99_us"] = 600.0  # over 500 us at 500 Hz, within 1,250 us at 200 Hz
+    assert not timing_verdict(timing, "realtime", PERIOD_NS)["firmware"]["kept"]
+    assert timing_verdict(timing, "realtime", 5_000_000)["firmware"]["kept"]
+
+
+def test_an_unrecorded_figure_is_not_judged_and_keeps_nothing() -> None:
+    timing = copy.deepcopy(_timing())
+    del timing["plant"]["tick_lateness_us"]  # a run directory from before the plant recorded it
+    v = timing_verdict(timing, "realtime", PERIOD_NS)
+    check = next(c for c in v["rig"]["checks"] if c["name"] == "plant tick lateness p99")
+    assert check["figure"] is None and check["pass"] is None
+    assert not v["rig"]["kept"] and v["firmware"]["kept"]
+    assert "plant tick lateness p99: not recorded" in "\n".join(verdict_lines(v))
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "inprocess"])
+def test_modes_without_deadlines_have_no_verdict(mode: str) -> None:
+    v = timing_verdict(_timing(), mode, PERIOD_NS)
+    assert v["applicable"] is False and "no deadlines" in v["reason"]
+    assert timing_verdict({}, "realtime", PERIOD_NS)["applicable"] is False
+
+
+def test_the_verdict_is_in_summary_json_and_report_md_and_survives_report(tmp_path) -> None:  # noqa: ANN001
+    s = load_scenario().with_overrides(duration_s=0.2)
+    ran = run_inprocess(s, progress=False)
+    timing = _timing(s.robot_count)
+    timing["plant"]["late_ticks"] = 30  # 0.3 % of ticks: the rig missed
+    record = RunRecord(scenario=s, mode="realtime", truth=ran.truth, columns=ran.columns, wall_s=0.2, timing=timing)
+    summary = write_run_directory(record, tmp_path, plots=False)
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert written["timing_verdict"] == summary["timing_verdict"]
+    assert written["timing_verdict"]["rig"]["kept"] is False and written["timing_verdict"]["firmware"]["kept"]
+    report = (tmp_path / "report.md").read_text()
+    assert "## Timing verdict" in report and "plant late ticks: 0.30 % (limit 0.1 %)" in report
+    # formation-sil report judges it again from the timing the run recorded
+    written["timing"]["plant"]["late_ticks"] = 0
+    written.pop("timing_verdict")
+    (tmp_path / "summary.json").write_text(json.dumps(written))
+    again = reevaluate_run_directory(tmp_path, plots=False)
+    assert again["timing_verdict"]["rig"]["kept"] is True
+    assert "The rig (plant, CAN medium, scheduling) **kept its deadlines**" in (tmp_path / "report.md").read_text()
