@@ -45,7 +45,7 @@ from firmware_py.neighbour_table import NeighbourTable
 from protocols.can_codec import Sync
 from protocols.neighbour import NeighbourState
 from runtime.canbus import open_bus, quiet_socketcand_client_logs
-from runtime.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns, thread_cpu_ns
+from runtime.clock import PeriodicLoop, PhaseRule, mavlink_signing_epoch_10us, monotonic_ns, thread_cpu_ns
 from runtime.driver_profiles import driver_profile
 from runtime.faults import CRASH_EXIT_CODE, CrashSchedule, NeighbourFaults
 from runtime.fleet import firmware_config
@@ -107,6 +107,8 @@ class FirmwareProcess:
         self.ticks_done = 0
         self.overruns = self.skipped = 0
         self.stale_cycles = 0  # real time: cycles without a new plant sample
+        self.rig_late_feedback = 0  # real time: on-time cycles whose sample the rig had not delivered by its deadline
+        self.feedback_wait = LatencyStats()  # real time: a cycle waiting for its sample (runtime.clock.PhaseRule)
         self._feedback_rx_ns = 0
         self.ready_token: object | None = None  # the start-up barrier's liveliness token, held while running
         self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
@@ -296,6 +298,28 @@ class FirmwareProcess:
             if self.frames.is_feedback(self.frames.accept(msg.arbitration_id, bytes(msg.data))):
                 self._feedback_rx_ns = monotonic_ns()
 
+    def _await_sample(self, rule: PhaseRule, anchor_ns: int, cycle: int) -> None:
+        """Real time, the phase rule: a cycle whose sample (plant tick ``cycle``) is not complete yet waits
+        for it until its feedback deadline; not there by then, and the cycle was on time: the rig's miss."""
+        synced = self.frames.synced_sample
+        if synced is not None and rule.behind(cycle, synced[0]) == 0:
+            return
+        until = rule.feedback_deadline_ns(anchor_ns, cycle)
+        start = now = monotonic_ns()
+        while now < until:
+            msg = self.bus.recv(timeout=(until - now) * 1e-9)
+            if msg is None:
+                break
+            if self.frames.is_feedback(self.frames.accept(msg.arbitration_id, bytes(msg.data))):
+                self._feedback_rx_ns = monotonic_ns()
+            synced = self.frames.synced_sample
+            if synced is not None and rule.behind(cycle, synced[0]) == 0:
+                self.feedback_wait.add(monotonic_ns() - start)
+                return
+            now = monotonic_ns()
+        if start < until:
+            self.rig_late_feedback += 1
+
     def _send(self, right_v: float, left_v: float) -> None:
         for arb, data in self.frames.command_frames(right_v, left_v, enable=self.core.armed):
             self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=self.codec.is_extended(arb)))
@@ -361,8 +385,11 @@ class FirmwareProcess:
             sync = self._take_frames(timeout_s=0.5)
             if sync is not None and sync.tick == 0:
                 break
-        # Run a quarter period behind the plant's ticks, so each cycle finds that tick's feedback.
-        loop = PeriodicLoop(period, start_ns=monotonic_ns() + period // 4)
+        # The phase rule (runtime.clock.PhaseRule): cycle k a quarter period after sample k is due, waiting
+        # for it if it is late, up to its feedback deadline.
+        anchor_ns = monotonic_ns()  # sample 0 arrived
+        rule = PhaseRule(period)
+        loop = PeriodicLoop(period, start_ns=rule.deadline_ns(anchor_ns, 0))
         last_tick = -1
         last_sample = None  # plant tick of the feedback used last (its SYNC follows it)
         for tick, deadline_ns, wake_ns in loop:
@@ -370,6 +397,7 @@ class FirmwareProcess:
                 break
             self.wake_lateness.add(wake_ns - deadline_ns)
             self._drain_frames()
+            self._await_sample(rule, anchor_ns, tick)
             synced = self.frames.synced_sample  # the latest complete tick: both wheels, then its SYNC
             if synced is None:
                 continue
@@ -409,6 +437,7 @@ class FirmwareProcess:
             "robot": self.robot, "mode": self.args.mode, "ticks": self.ticks_done, "cpu_s": self.loop_cpu_s,
             "restarted_at_tick": None if self.resumed_from is None else self.joined_ns // self.config.period_ns,
             "overruns": self.overruns, "skipped_cycles": self.skipped, "stale_feedback_cycles": self.stale_cycles,
+            "rig_late_feedback_cycles": self.rig_late_feedback, "feedback_wait_us": self.feedback_wait.summary(),
             "wake_lateness_us": self.wake_lateness.summary(),
             "compute_us": self.compute.summary(),
             "neighbour_wait_us": self.neighbour_wait.summary(),

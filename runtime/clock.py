@@ -21,6 +21,8 @@ MAVLink router's tlogs), which are set beside the candump logs' wall clock.
 - :class:`PeriodicLoop`: an iterator over cycles built on both, with an
   injectable clock and sleeper (tests use a fake clock) and a
   :class:`runtime.timing.JitterRecorder` of wake-up lateness and period jitter.
+- :class:`PhaseRule`: where a real-time firmware's cycles sit against the
+  drivers' sampling, and how long a cycle waits for the sample it needs.
 
 A typical firmware run loop::
 
@@ -59,6 +61,7 @@ __all__ = [
     "CycleDecision",
     "PeriodicLoop",
     "PeriodicSchedule",
+    "PhaseRule",
     "monotonic_ns",
     "sleep_until_ns",
     "thread_cpu_ns",
@@ -320,6 +323,85 @@ class PeriodicLoop:
             "skipped": self.skipped,
             **self.jitter.summary(),
         }
+
+
+TICK_MODULUS = 1 << 32  # SYNC carries the plant's tick modulo 2^32
+
+
+class PhaseRule:
+    """Where a real-time firmware's cycle sits against the drivers' sampling (pure: no clock).
+
+    The drivers sample at the plant's ticks ``P_k = P_0 + k * T`` and send
+    sample ``k`` (both wheels' feedback, then SYNC(k)). A firmware anchors
+    its grid on the arrival of sample 0 (``anchor_ns``, which is ``P_0``
+    plus that sample's delivery) and, as a real controller is placed after
+    its sensors' sampling, runs cycle ``k`` on the sample ``k`` that the
+    drivers took at the start of the same period:
+
+    - its deadline is ``anchor + k * T + offset`` (``offset`` T/4 by
+      default: by then the sample has usually arrived, so the cycle needs
+      one wake-up, not one per frame);
+    - a cycle that finds sample ``k`` not yet complete waits for it (never
+      runs on the sample it already used, never skips because the rig was
+      a little slow) until its feedback deadline ``anchor + k * T +
+      offset + wait``, ``wait`` T/4 by default: a cycle started by then and
+      costing at most T/4 gets its command to the plant before ``P_{k+1}``
+      while sample 0's own delivery took less than T/4;
+    - a sample not delivered by the feedback deadline is the rig's miss
+      (plant late, medium late, the machine's scheduling), counted apart
+      from the firmware's own overruns and skipped cycles.
+
+    So a cycle that is on time (awake before its feedback deadline) never
+    runs on stale feedback because of the rig: either the sample is there
+    in time, or the miss is the rig's and is counted as such.
+
+    Parameters
+    ----------
+    period_ns : int
+        Control period ``T`` [ns], positive.
+    offset_ns : int, optional
+        Deadline of cycle ``k`` after ``anchor + k * T`` [ns]; default ``T // 4``.
+    wait_ns : int, optional
+        How long past its deadline a cycle waits for its sample [ns]; default ``T // 4``.
+
+    Raises
+    ------
+    ClockError
+        If the period is not positive, or ``offset + wait`` is not within ``0..T``.
+
+    >>> rule = PhaseRule(2_000_000)
+    >>> rule.deadline_ns(anchor_ns=10_000_000, cycle=3), rule.feedback_deadline_ns(10_000_000, 3)
+    (16500000, 17000000)
+    >>> rule.behind(cycle=3, sample_tick=2), rule.behind(3, 3), rule.behind(3, 5)
+    (1, 0, 0)
+    """
+
+    __slots__ = ("period_ns", "offset_ns", "wait_ns")
+
+    def __init__(self, period_ns: int, offset_ns: int | None = None, wait_ns: int | None = None) -> None:
+        if not isinstance(period_ns, int) or isinstance(period_ns, bool) or period_ns <= 0:
+            raise ClockError(f"period_ns must be a positive integer [ns], got {period_ns!r}")
+        self.period_ns = period_ns
+        self.offset_ns = period_ns // 4 if offset_ns is None else int(offset_ns)
+        self.wait_ns = period_ns // 4 if wait_ns is None else int(wait_ns)
+        if self.offset_ns < 0 or self.wait_ns < 0 or self.offset_ns + self.wait_ns > period_ns:
+            raise ClockError(f"offset ({self.offset_ns} ns) and wait ({self.wait_ns} ns) must be >= 0 and "
+                             f"together at most the period ({period_ns} ns)")
+
+    def deadline_ns(self, anchor_ns: int, cycle: int) -> int:
+        """Deadline of cycle ``cycle`` [ns], on the clock of ``anchor_ns`` (sample 0's arrival)."""
+        return anchor_ns + cycle * self.period_ns + self.offset_ns
+
+    def feedback_deadline_ns(self, anchor_ns: int, cycle: int) -> int:
+        """Until when cycle ``cycle`` waits for its sample [ns]; after it, the sample is the rig's miss."""
+        return self.deadline_ns(anchor_ns, cycle) + self.wait_ns
+
+    @staticmethod
+    def behind(cycle: int, sample_tick: int) -> int:
+        """Samples the latest complete one (plant tick ``sample_tick``, modulo 2^32) is behind what
+        cycle ``cycle`` needs (sample ``cycle``): 0 when it is that sample or a newer one."""
+        lag = (cycle - sample_tick) % TICK_MODULUS
+        return 0 if lag >= TICK_MODULUS // 2 else lag
 
 
 MAVLINK_SIGNING_EPOCH_S = 1_420_070_400  # 2015-01-01T00:00:00Z, the epoch of MAVLink 2 signing timestamps

@@ -1,0 +1,147 @@
+"""The phase rule of a real-time firmware: its cycle against the drivers' sampling.
+
+The rule itself (``runtime.clock.PhaseRule``) on a simulated timeline, and
+the firmware's use of it (``FirmwareProcess._await_sample``) on a scripted
+bus carrying the real frames.
+"""
+
+from __future__ import annotations
+
+import types
+
+import can
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from firmware_py.can_frames import FirmwareFrames
+from firmware_py.process import FirmwareProcess
+from protocols.can_codec import RobotCanCodec, Sync, Wheel, WheelFeedback
+from runtime.clock import ClockError, PhaseRule, monotonic_ns
+from runtime.timing import LatencyStats
+
+T = 2_000_000  # 500 Hz
+CODEC = RobotCanCodec.load_file()
+
+
+def _cycle_decision(rule: PhaseRule, arrivals: list[int], cycle: int, wake_ns: int) -> tuple[str, int]:
+    """What a cycle does under the rule, on a timeline where sample j arrives at ``arrivals[j]``:
+    ``("fresh", sample used)`` or ``("rig late", latest sample)``; as ``_await_sample`` decides."""
+    anchor = arrivals[0]
+    until = rule.feedback_deadline_ns(anchor, cycle)
+    latest = max(j for j, a in enumerate(arrivals) if a <= max(wake_ns, min(arrivals[cycle], until)))
+    if rule.behind(cycle, latest) == 0:
+        return "fresh", latest
+    return "rig late", latest
+
+
+@given(st.lists(st.integers(0, T // 2), min_size=3, max_size=40),  # each sample's delivery after its tick
+       st.data())
+def test_an_on_time_cycle_never_sees_stale_feedback_from_a_rig_within_its_budget(delays: list[int],
+                                                                                 data: st.DataObject) -> None:
+    rule = PhaseRule(T)
+    arrivals = [k * T + d for k, d in enumerate(delays)]  # the plant's ticks at k * T
+    anchor = arrivals[0]
+    for k in range(len(arrivals)):
+        # on time: awake at or after the deadline, no later than the feedback deadline
+        wake = rule.deadline_ns(anchor, k) + data.draw(st.integers(0, rule.wait_ns))
+        outcome, used = _cycle_decision(rule, arrivals, k, wake)
+        within_budget = arrivals[k] <= rule.feedback_deadline_ns(anchor, k)
+        assert (outcome == "fresh") == within_budget
+        if within_budget:
+            assert used == k  # this period's sample, never the one the last cycle used
+        # the budget: sample k delivered at most offset + wait later than sample 0 was
+        assert within_budget == (delays[k] - delays[0] <= rule.offset_ns + rule.wait_ns)
+
+
+def test_the_old_rule_lost_cycles_that_the_new_one_keeps() -> None:
+    """Samples 0.1 ms late at first and 0.6 ms late later: a cycle a quarter period after sample 0's
+    arrival, without waiting, finds the previous sample; under the rule it waits 0.1 ms and runs on time."""
+    rule = PhaseRule(T)
+    arrivals = [100_000] + [k * T + 700_000 for k in range(1, 10)]
+    anchor = arrivals[0]
+    for k in range(1, 10):
+        deadline = rule.deadline_ns(anchor, k)  # anchor + k T + T/4 = k T + 600 us
+        assert max(j for j, a in enumerate(arrivals) if a <= deadline) == k - 1  # stale without waiting
+        assert _cycle_decision(rule, arrivals, k, deadline) == ("fresh", k)
+
+
+def test_a_command_from_a_cycle_started_by_its_feedback_deadline_reaches_the_next_plant_tick() -> None:
+    rule = PhaseRule(T)
+    first_delivery, cost = T // 4 - 1, T // 4  # sample 0 within T/4 of its tick; a cycle of at most T/4
+    for k in (0, 1, 1000):
+        assert rule.feedback_deadline_ns(first_delivery, k) + cost < (k + 1) * T
+
+
+def test_behind_counts_modulo_the_sync_tick_width() -> None:
+    assert PhaseRule.behind(5, 5) == 0 and PhaseRule.behind(5, 6) == 0 and PhaseRule.behind(5, 3) == 2
+    assert PhaseRule.behind(1 << 32, 0) == 0  # SYNC's tick wrapped: the same sample
+    assert PhaseRule.behind((1 << 32) + 1, (1 << 32) - 1) == 2
+
+
+def test_rule_refuses_a_budget_beyond_the_period() -> None:
+    with pytest.raises(ClockError):
+        PhaseRule(T, offset_ns=T // 2, wait_ns=T // 2 + 1)
+    with pytest.raises(ClockError):
+        PhaseRule(0)
+
+
+# -- the firmware's wait, on a scripted bus ------------------------------------
+
+
+class ScriptedBus:
+    """Hands out the frames given, then times out (returns None) after sleeping nothing."""
+
+    def __init__(self, frames: list[tuple[int, bytes]]) -> None:
+        self.frames = list(frames)
+        self.timeouts: list[float] = []
+
+    def recv(self, timeout: float) -> can.Message | None:
+        self.timeouts.append(timeout)
+        if not self.frames:
+            return None
+        arb, data = self.frames.pop(0)
+        return can.Message(arbitration_id=arb, data=data, is_extended_id=False)
+
+
+def _sample(tick: int) -> list[tuple[int, bytes]]:
+    return [CODEC.encode(WheelFeedback(Wheel.RIGHT, 10 * tick, 0.1, tick % 16)),
+            CODEC.encode(WheelFeedback(Wheel.LEFT, 10 * tick, 0.1, tick % 16)), CODEC.encode(Sync(tick, tick * 2000))]
+
+
+def _firmware(frames: list[tuple[int, bytes]], have: int | None) -> types.SimpleNamespace:
+    fw = types.SimpleNamespace(frames=FirmwareFrames(CODEC), bus=ScriptedBus(frames), feedback_wait=LatencyStats(),
+                               rig_late_feedback=0, _feedback_rx_ns=0)
+    if have is not None:
+        for arb, data in _sample(have):
+            fw.frames.accept(arb, data)
+    return fw
+
+
+def _await(fw: types.SimpleNamespace, anchor_ns: int, cycle: int) -> None:
+    FirmwareProcess._await_sample(fw, PhaseRule(T), anchor_ns, cycle)  # type: ignore[arg-type]
+
+
+def test_firmware_runs_at_once_on_the_sample_it_needs() -> None:
+    fw = _firmware([], have=7)
+    _await(fw, anchor_ns=monotonic_ns(), cycle=7)
+    assert fw.bus.timeouts == [] and fw.rig_late_feedback == 0 and fw.feedback_wait.count == 0
+
+
+def test_firmware_waits_for_a_late_sample_and_uses_it() -> None:
+    fw = _firmware(_sample(7), have=6)
+    now = monotonic_ns()
+    _await(fw, anchor_ns=now - 7 * T - T // 4, cycle=7)  # at its deadline: T/4 left to wait
+    assert fw.frames.synced_sample is not None and fw.frames.synced_sample[0] == 7
+    assert len(fw.bus.timeouts) == 3 and 0 < fw.bus.timeouts[0] <= T / 4 * 1e-9 + 1e-6
+    assert fw.feedback_wait.count == 1 and fw.rig_late_feedback == 0
+
+
+def test_a_sample_the_rig_did_not_deliver_by_the_feedback_deadline_is_the_rigs_miss() -> None:
+    fw = _firmware(_sample(6)[:2], have=6)  # sample 7's wheels never complete with a SYNC
+    _await(fw, anchor_ns=monotonic_ns() - 7 * T, cycle=7)
+    assert fw.rig_late_feedback == 1 and fw.feedback_wait.count == 0
+    # a cycle that itself woke after its feedback deadline: the firmware was late, not the rig
+    late = _firmware([], have=6)
+    _await(late, anchor_ns=monotonic_ns() - 8 * T, cycle=7)
+    assert late.bus.timeouts == [] and late.rig_late_feedback == 0
