@@ -36,6 +36,8 @@ SHORT_RUNS: dict[str, tuple[list[str], str]] = {
     "formation-sil bench": (["--duration", "0.4", "--breakdown-s", "0.2"], r"in-process real-time factor: [0-9.]+x"),
     "tools.bench": (["--duration", "0.4", "--breakdown-s", "0.2"], r"in-process real-time factor: [0-9.]+x"),
     "tools.bench_rig": (["--duration", "0.5", "--floor-ticks", "100"], r"floor, the same lockstep CAN path alone"),
+    # the default scheduling and no hog: a real-time run that needs no permission and leaves the machine alone
+    "tools.bench_realtime": (["--duration", "1", "--policy", "none", "--hog", "off"], r"\| none \| off \| [0-9.]+ /"),
     "tools.bench_codec": (["--number", "200", "--repeat", "1"], r"mean +[0-9.]+"),
     "tools.fuzz": (["--target", "neighbour", "--inputs", "300"], r"\| neighbour \| 300 \| \d+ \| \d+ \| 0 \(0\) \|"),
     "tools.bench_vcan": (["--pings", "50", "--burst", "200", "--robots", "2", "--ticks", "50"],

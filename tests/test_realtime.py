@@ -22,6 +22,7 @@ from hil.launcher import RigSetupError, check_rt_policy, run_rig
 from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, probe, rt_plan
 from runtime.rigargs import RigArgs, parse_rig_args
 from runtime.scenario import load_scenario
+from tools.bench_realtime import figures, start_hogs, stop_hogs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -142,3 +143,23 @@ def test_default_policy_is_recorded_as_the_kernels_default(tmp_path) -> None:  #
     assert outcome.failure is None, outcome.failure
     assert outcome.scheduling is not None and outcome.scheduling["plan"] is None
     assert {s["policy"] for s in outcome.scheduling["observed"].values() if s} == {"SCHED_OTHER"}
+
+
+def test_the_benchmarks_cpu_hogs_end_by_themselves() -> None:
+    hogs = start_hogs(0.3)
+    try:
+        assert len(hogs) == os.cpu_count()
+        assert all(h.wait(timeout=30) == 0 for h in hogs)  # bounded: each ended on its own
+    finally:
+        stop_hogs(hogs)
+
+
+def test_the_benchmark_reports_the_worst_robot_and_each_sides_verdict() -> None:
+    timing = {"plant": {"ticks": 1000, "late_ticks": 2, "tick_lateness_us": {"p99_us": 90.0},
+                        "can_send_us": {"p99_us": 400.0}, "missing_commands": [3, 30]},
+              "robots": [{"robot": k, "ticks": 1000, "overruns": 4 * k, "rig_late_feedback_cycles": 0,
+                          "wake_lateness_us": {"p99_us": 100.0 + k}, "feedback_to_voltage_us": {"p99_us": 500.0}}
+                         for k in range(2)]}
+    f = figures(timing, 2_000_000)
+    assert (f["missing"], f["overruns"], f["wake_p99"], f["plant_late"]) == (3.0, 0.4, 101.0, 0.2)
+    assert f["rig_kept"] is False and f["firmware_kept"] is False  # 0.2 % late ticks; robot 1 missing 3 %

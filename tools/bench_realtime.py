@@ -1,0 +1,141 @@
+"""Benchmark of real-time rig runs: with and without ``--rt-policy fifo``, on an idle and on a loaded machine.
+
+    python -m tools.bench_realtime [--duration S] [--scenario FILE] [--policy none|fifo|both]
+                                   [--hog off|on|both] [--out DIR]
+
+Runs ``formation-sil run --mode realtime`` (the default scenario, or
+``--scenario``) for each combination asked, one after the other: the
+real-time policy off (the kernel's default scheduling) and on
+(``runtime.realtime``: SCHED_FIFO, memory locked, medium and plant pinned),
+and without or with a CPU hog: one busy process per CPU (plain
+``SCHED_OTHER``, nice 0), started just before the rig and bounded to the
+run (each ends by itself ``duration + 60 s`` later at most, and is killed
+by its pid when the run is over). Prints, per run, the figures of issue 13
+with their targets, the timing verdict of each side
+(``hil.timing_verdict``) and the load average before it started.
+
+Figures (worst over the robots): plant ticks without a new command from a
+robot, firmware overruns, wake-up lateness p99, feedback-to-voltage p99;
+the rig's own: plant tick lateness p99, the plant's CAN send of a tick
+p99, late plant ticks, cycles whose feedback the rig delivered late.
+
+The SCHED_FIFO runs hold both CPUs above every ordinary process for their
+duration (the kernel's RT throttling keeps 5 % for the rest): other work
+on the machine waits meanwhile. Exit status 2 where the policy is not
+permitted (``--policy none`` needs no permission).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import formation_sil_native
+from hil.launcher import RigSetupError, check_rt_policy, run_rig
+from hil.timing_verdict import timing_verdict
+from runtime.scenario import load_scenario
+
+HOG = "import time\nend = time.monotonic() + {s}\nwhile time.monotonic() < end:\n    pass\n"
+
+TARGETS = {"missing": 1.0, "overruns": 0.5, "wake_p99": 500.0, "f2v_p99": 1000.0}  # %, %, us, us (issue 13)
+
+
+def start_hogs(bound_s: float) -> list[subprocess.Popen[bytes]]:
+    """One busy process per CPU, each ending by itself after ``bound_s`` at most."""
+    return [subprocess.Popen([sys.executable, "-c", HOG.format(s=bound_s)], stdin=subprocess.DEVNULL)
+            for _ in range(os.cpu_count() or 1)]
+
+
+def stop_hogs(hogs: list[subprocess.Popen[bytes]]) -> None:
+    for hog in hogs:
+        if hog.poll() is None:
+            os.kill(hog.pid, signal.SIGKILL)
+        hog.wait()
+
+
+def _p99(stats: Any) -> float:
+    return float(stats["p99_us"]) if isinstance(stats, dict) and stats.get("p99_us") is not None else float("nan")
+
+
+def figures(timing: dict[str, Any], period_ns: int) -> dict[str, Any]:
+    """The issue's figures of one real-time run (worst robot), the rig's own, and the verdict."""
+    plant, robots = timing["plant"], timing["robots"]
+    ticks = plant["ticks"]
+    verdict = timing_verdict(timing, "realtime", period_ns)
+    return {
+        "missing": 100 * max(plant["missing_commands"]) / ticks,
+        "overruns": max(100 * r["overruns"] / r["ticks"] for r in robots),
+        "wake_p99": max(_p99(r.get("wake_lateness_us")) for r in robots),
+        "f2v_p99": max(_p99(r.get("feedback_to_voltage_us")) for r in robots),
+        "plant_late_p99": _p99(plant.get("tick_lateness_us")),
+        "plant_send_p99": _p99(plant.get("can_send_us")),
+        "plant_late": 100 * plant.get("late_ticks", 0) / ticks,
+        "rig_late_feedback": max(100 * r.get("rig_late_feedback_cycles", 0) / r["ticks"] for r in robots),
+        "rig_kept": verdict["rig"]["kept"], "firmware_kept": verdict["firmware"]["kept"],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tools.bench_realtime", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run (default 30)")
+    parser.add_argument("--scenario", help="scenario TOML (default: the embedded default)")
+    parser.add_argument("--policy", choices=("none", "fifo", "both"), default="both")
+    parser.add_argument("--hog", choices=("off", "on", "both"), default="both",
+                        help="a busy process per CPU beside the rig (default: without, then with)")
+    parser.add_argument("--out", type=Path, help="keep the run directories here (default: temporary)")
+    args = parser.parse_args(argv)
+    if not 0.5 <= args.duration <= 600:
+        parser.error(f"--duration must be in [0.5, 600] s, got {args.duration}")
+    policies = ["none", "fifo"] if args.policy == "both" else [args.policy]
+    hogs_on = [False, True] if args.hog == "both" else [args.hog == "on"]
+    if "fifo" in policies:
+        try:
+            check_rt_policy("fifo")
+        except RigSetupError as exc:
+            print(f"bench_realtime: {exc}", file=sys.stderr)
+            return 2
+    scenario = load_scenario(args.scenario).with_overrides(duration_s=args.duration)
+    print(f"scenario {scenario.name}: {scenario.robot_count} robots, {scenario.control_rate_hz:.0f} Hz, "
+          f"{args.duration:g} s real time per run; build: {formation_sil_native.status()}; {os.cpu_count()} CPUs")
+    rows = []
+    for hog in hogs_on:
+        for policy in policies:
+            load = os.getloadavg()
+            with tempfile.TemporaryDirectory(prefix="bench_realtime_") as tmp:
+                out = args.out / f"{policy}-{'hog' if hog else 'idle'}" if args.out else Path(tmp)
+                hogs = start_hogs(args.duration + 60.0) if hog else []
+                try:
+                    outcome = run_rig(scenario, "realtime", out, progress=False, rt_policy=policy)
+                finally:
+                    stop_hogs(hogs)
+            if outcome.record is None or outcome.failure:
+                print(f"run ({policy}, hog {'on' if hog else 'off'}) failed: {outcome.failure}", file=sys.stderr)
+                return 1
+            rows.append((policy, hog, load, figures(outcome.record.timing, scenario.period_ns)))
+            time.sleep(2.0)  # let the load settle between runs
+    print("\n| policy | CPU hog | load avg before (1/5/15 min) | plant ticks without a new command | firmware "
+          "overruns | wake-up lateness p99 | feedback->voltage p99 | plant tick lateness p99 | plant CAN send "
+          "p99 | late plant ticks | feedback late (rig) | rig kept | firmware kept |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for policy, hog, load, f in rows:
+        print(f"| {policy} | {'on' if hog else 'off'} | {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} "
+              f"| {f['missing']:.2f} % | {f['overruns']:.2f} % | {f['wake_p99']:.0f} us | {f['f2v_p99']:.0f} us "
+              f"| {f['plant_late_p99']:.0f} us | {f['plant_send_p99']:.0f} us | {f['plant_late']:.2f} % "
+              f"| {f['rig_late_feedback']:.2f} % | {'yes' if f['rig_kept'] else 'no'} "
+              f"| {'yes' if f['firmware_kept'] else 'no'} |")
+    print(f"\ntargets (issue 13, with the policy): plant ticks without a new command <= {TARGETS['missing']} %, "
+          f"overruns <= {TARGETS['overruns']} %, wake-up lateness p99 <= {TARGETS['wake_p99']:.0f} us, "
+          f"feedback->voltage p99 <= {TARGETS['f2v_p99']:.0f} us (worst robot each)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
