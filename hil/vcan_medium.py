@@ -51,8 +51,9 @@ locked, on ``--rt-cpus`` (``runtime.realtime``; ``formation-sil run --rt-policy 
 
 Bus logs (``--log-dir DIR``, or ``log_dir=``): every frame the medium receives
 on channel ``vcanN`` (the frames of that bus, whether or not another client
-listens) goes to ``DIR/vcanN.log`` in candump ``-L`` format through
-python-can's ``CanutilsLogWriter``, with the medium's receive time and the
+listens) goes to ``DIR/vcanN.log`` in candump ``-L`` format, the lines
+python-can's ``CanutilsLogWriter`` writes (byte for byte, formatted in
+batches by the medium itself), with the medium's receive time and the
 channel name on each line, in the order the medium forwarded them; the file
 is created when the channel is first opened, flushed every second and on
 stop, and closed on stop/SIGTERM/SIGINT. Read them back with
@@ -316,6 +317,7 @@ class _Client(asyncio.Protocol):
         # once per peer, then meter them (after the writes: off the latency path).
         frames: list[bytes] = []
         metered: list[tuple[int, bytes, bool]] = []
+        logged: list[bytes] | None = [] if channel.log is not None else None
         stamp, stamp_us = b"", 0
         for index, command in enumerate(parts):
             tokens = command.split()
@@ -328,24 +330,31 @@ class _Client(asyncio.Protocol):
                 if not stamp:
                     stamp_us = time.time_ns() // 1000
                     stamp = b"%d.%06d" % divmod(stamp_us, 1_000_000)
-                frames.append(
-                    b"< frame %s %s %s >" % (wire_id, stamp, binascii.hexlify(payload).upper())
-                )
+                hexdata = binascii.hexlify(payload).upper()
+                frames.append(b"< frame %s %s %s >" % (wire_id, stamp, hexdata))
                 metered.append((can_id, payload, extended))
+                if logged is not None:
+                    logged.append(b"%s#%s" % (wire_id, hexdata))  # the candump line's frame, formatted once
                 continue
             if frames:  # deliver what came before, in order, then act on the command
-                self._deliver(channel, frames, metered, stamp_us)
+                self._deliver(channel, frames, metered, stamp_us, logged)
                 frames, metered = [], []
+                logged = [] if channel.log is not None else None
             self._command(command)
             if self._state != _RAW:  # left raw mode: the rest takes the general path
                 for later in parts[index + 1 :]:
                     self._command(later)
                 return
         if frames:
-            self._deliver(channel, frames, metered, stamp_us)
+            self._deliver(channel, frames, metered, stamp_us, logged)
 
     def _deliver(
-        self, channel: _Channel, frames: list[bytes], metered: list[tuple[int, bytes, bool]], stamp_us: int
+        self,
+        channel: _Channel,
+        frames: list[bytes],
+        metered: list[tuple[int, bytes, bool]],
+        stamp_us: int,
+        logged: list[bytes] | None,
     ) -> None:
         payload = b"".join(frames) if len(frames) > 1 else frames[0]
         for peer in channel.receivers:
@@ -356,8 +365,8 @@ class _Client(asyncio.Protocol):
         add = channel.meter.add
         for can_id, data, extended in metered:
             add(can_id, data, extended)
-        if channel.log is not None:
-            channel.log.write(channel, metered, stamp_us)
+        if channel.log is not None and logged:
+            channel.log.write(channel, logged, stamp_us)
 
     # -- commands ---------------------------------------------------------
     def _command(self, command: bytes) -> None:
@@ -463,36 +472,36 @@ _LOG_FLUSH_S = 1.0
 
 
 class _CanLog:
-    """The candump ``-L`` log of one channel, written with python-can's ``CanutilsLogWriter``.
+    """The candump ``-L`` log of one channel, in the lines python-can's ``CanutilsLogWriter`` writes.
 
-    Written on the event-loop thread after the frames went to the peers (off
-    the latency path), into the writer's buffered text file.
+    Byte for byte what that writer writes for a received frame (tested against
+    it): ``(SECONDS.USECONDS) CHANNEL ID#DATA R``, the ID as ``%03X`` or
+    ``%08X`` and the data as upper-case hex, a time stamp never earlier than
+    the previous line's; but formatted from the text the medium already made
+    for the frame it forwards, one ``write`` per batch of frames, into a
+    buffered binary file, rather than through a ``can.Message`` and a
+    ``write`` per frame (about half the medium's logging CPU, see
+    ``tools.bench_rig --baseline-ref``). Written on the event-loop thread
+    after the frames went to the peers (off the latency path).
     """
 
-    __slots__ = ("path", "_writer", "_message")
+    __slots__ = ("path", "_file", "_name", "_last_us", "_last_stamp")
 
     def __init__(self, path: str, channel_name: str, *, append: bool = False) -> None:
-        from can import Message  # python-can only when logging (it is slow to import)
-        from can.io.canutils import CanutilsLogWriter
-
         self.path = path
-        self._writer = CanutilsLogWriter(path, channel=channel_name, append=append)
-        # One Message, refilled per frame: the writer formats it at once and
-        # keeps no reference. Saves building a Message per frame (~1.5 us).
-        self._message = Message(channel=channel_name, is_extended_id=False, is_rx=True)
+        self._file = open(path, "ab" if append else "wb", buffering=1 << 16)  # noqa: SIM115 - closed by close()
+        self._name = channel_name.encode("ascii")
+        self._last_us = -1
+        self._last_stamp = b""
 
-    def write(self, channel: _Channel, frames: Sequence[tuple[int, bytes, bool]], stamp_us: int) -> None:
-        """Log ``(id, data, extended)`` frames received at ``stamp_us`` [us since the epoch]."""
-        message = self._message
-        message.timestamp = stamp_us / 1e6
-        on_message = self._writer.on_message_received
+    def write(self, channel: _Channel, frames: Sequence[bytes], stamp_us: int) -> None:
+        """Log frames (each ``ID#DATA`` as the line writes it) received at ``stamp_us`` [us since the epoch]."""
+        if stamp_us > self._last_us:  # the wall clock went back: keep the last stamp, as the writer does
+            self._last_us = stamp_us
+            self._last_stamp = b"%d.%06d" % divmod(stamp_us, 1_000_000)
+        prefix = b"(%s) %s " % (self._last_stamp, self._name)
         try:
-            for can_id, data, extended in frames:
-                message.arbitration_id = can_id
-                message.is_extended_id = extended
-                message.data = data  # type: ignore[assignment]  # bytes: the writer only calls .hex()
-                message.dlc = len(data)
-                on_message(message)
+            self._file.write(prefix + (b" R\n" + prefix).join(frames) + b" R\n")
         except (OSError, ValueError) as exc:  # disk full, or closed: stop logging, keep forwarding
             log.error("stopped logging %s to %s: %s", channel.name, self.path, exc)
             channel.log = None
@@ -500,13 +509,13 @@ class _CanLog:
 
     def flush(self) -> None:
         try:
-            self._writer.file.flush()
+            self._file.flush()
         except (OSError, ValueError) as exc:
             log.error("cannot flush %s: %s", self.path, exc)
 
     def close(self) -> None:
         try:
-            self._writer.stop()  # flushes and closes the file
+            self._file.close()  # flushes
         except (OSError, ValueError) as exc:
             log.error("cannot close %s: %s", self.path, exc)
 
@@ -524,7 +533,7 @@ class VcanMedium:
         Nominal bit rate of every channel for the load figures [bit/s].
     log_dir : str or os.PathLike, optional
         Write every frame of channel ``NAME`` to ``log_dir/NAME.log``
-        (candump format, python-can's ``CanutilsLogWriter``); the directory
+        (candump format, python-can's ``CanutilsLogWriter``'s lines); the directory
         is created on start. Default: no logs.
 
     Raises
@@ -806,7 +815,7 @@ class VcanMedium:
             channel.first_frame_ns = time.monotonic_ns()
         channel.meter.add(can_id, payload, extended)
         if channel.log is not None:
-            channel.log.write(channel, ((can_id, payload, extended),), stamp_us)
+            channel.log.write(channel, [b"%s#%s" % (wire_id, binascii.hexlify(payload).upper())], stamp_us)
 
 
 # -- process entry point ---------------------------------------------------

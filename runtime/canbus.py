@@ -23,7 +23,7 @@ import logging
 import os
 import re
 import socket
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -207,27 +207,40 @@ def vcan_available(channel: str = "vcan0") -> bool:
 
 
 def send_batch(bus: can.BusABC, messages: list[can.Message]) -> None:
-    """Send ``messages`` in order, as one TCP segment on a socketcand bus.
+    """Send ``messages`` in order, as one write on a socketcand bus.
 
     python-can's socketcand client writes every frame with its own
-    ``sendall`` and TCP_NODELAY, so frames sent back to back leave as one
-    segment each: one wake-up of the medium and of every receiver per
-    frame. Corking the socket (Linux ``TCP_CORK``) for the batch sends them
-    as one segment, which the medium forwards as one write; the frames and
-    their order are unchanged. Other interfaces (and a client without the
-    socket attribute, should python-can rename it) send frame by frame.
+    ``sendall`` and, with ``tcp_tune``, a ``setsockopt(TCP_QUICKACK)`` after
+    it: two system calls per frame, and with TCP_NODELAY one segment per
+    frame (one wake-up of the medium and of every receiver per frame). Here
+    each frame is formatted by python-can's own
+    ``convert_can_message_to_ascii_message`` (the same text its ``send``
+    writes) and the batch goes out with one ``sendall``, then one
+    ``TCP_QUICKACK`` as its ``tcp_tune`` does: one segment and two system
+    calls per batch. (Before, the batch was corked around python-can's
+    ``send`` of each frame: one segment too, but ``2 + 2 n`` system calls.)
+    The frames and their order are unchanged. Other interfaces (and a
+    client without those attributes, should python-can rename them) send
+    frame by frame.
     """
-    sock = getattr(bus, "_SocketCanDaemonBus__socket", None) if _CORK is not None else None
+    sock = getattr(bus, "_SocketCanDaemonBus__socket", None) if _TO_ASCII is not None else None
     if sock is None or len(messages) < 2:
         for message in messages:
             bus.send(message)
         return
-    sock.setsockopt(socket.IPPROTO_TCP, _CORK, 1)
+    assert _TO_ASCII is not None
+    sock.sendall("".join(map(_TO_ASCII, messages)).encode("ascii"))
+    if _QUICKACK is not None and getattr(bus, "_SocketCanDaemonBus__tcp_tune", False):
+        sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
+
+
+def _socketcand_formatter() -> Callable[[can.Message], str] | None:
     try:
-        for message in messages:
-            bus.send(message)
-    finally:
-        sock.setsockopt(socket.IPPROTO_TCP, _CORK, 0)  # uncorking sends the batch now
+        from can.interfaces.socketcand.socketcand import convert_can_message_to_ascii_message
+    except ImportError:  # pragma: no cover - python-can moved it: frame by frame
+        return None
+    return convert_can_message_to_ascii_message  # type: ignore[no-any-return]
 
 
-_CORK: int | None = getattr(socket, "TCP_CORK", None)
+_TO_ASCII = _socketcand_formatter()
+_QUICKACK: int | None = getattr(socket, "TCP_QUICKACK", None)

@@ -208,3 +208,55 @@ def test_kernel_bus_recorder_logs_and_meters_each_bus(tmp_path: Path) -> None:
         assert decode_log(path, CODEC).undecodable == 0
         assert stats[channel]["frames"] == len(frames)
         assert stats[channel]["bits"] == sum(can_frame_bits(m.arbitration_id, bytes(m.data)) for m in frames)
+
+
+def test_the_mediums_log_lines_are_python_cans_writers_byte_for_byte(tmp_path: Path) -> None:
+    """The medium formats candump lines itself, in batches; python-can's CanutilsLogWriter, given the
+    same frames and time stamps, writes the same bytes (the wall clock going back included)."""
+    from can.io.canutils import CanutilsLogWriter
+
+    from hil.vcan_medium import _CanLog
+
+    quiet_socketcand_client_logs()
+    frames = [can.Message(arbitration_id=0x7FF, data=bytes(range(8)), is_extended_id=False),
+              can.Message(arbitration_id=0x001, data=b"", is_extended_id=False),
+              can.Message(arbitration_id=0x1FFF_FFFF, data=b"\xab\x0c", is_extended_id=True),
+              can.Message(arbitration_id=0x0, data=b"\x00", is_extended_id=True)]
+    with VcanMedium(log_dir=tmp_path / "can") as medium:
+        kwargs = {"interface": "socketcand", "host": "127.0.0.1", "port": medium.port, "channel": "vcan3",
+                  "tcp_tune": True}
+        a, b = can.Bus(**kwargs), can.Bus(**kwargs)
+        try:
+            from runtime.canbus import send_batch
+
+            for _ in range(3):
+                send_batch(a, frames)  # one segment: one batch of the hot path
+                recv_n(b, len(frames))
+            a.send(frames[0])  # and a single frame
+            recv_n(b, 1)
+        finally:
+            a.shutdown()
+            b.shutdown()
+    written = (tmp_path / "can" / "vcan3.log").read_bytes()
+    logged = read_candump(tmp_path / "can" / "vcan3.log")
+    assert len(logged) == 13
+    expected = tmp_path / "expected.log"
+    writer = CanutilsLogWriter(expected, channel="vcan3")
+    for message in logged:
+        writer.on_message_received(can.Message(timestamp=message.timestamp, arbitration_id=message.arbitration_id,
+                                               is_extended_id=message.is_extended_id, data=message.data,
+                                               channel="vcan3", is_rx=True))
+    writer.stop()
+    assert written == expected.read_bytes()
+    # stamps that go back (the wall clock stepped): both keep the last one
+    ours, theirs = tmp_path / "ours.log", tmp_path / "theirs.log"
+    log = _CanLog(str(ours), "vcan0")
+    writer = CanutilsLogWriter(theirs, channel="vcan0")
+    for stamp_us in (1_766_230_000_123_456, 1_766_230_000_000_001, 1_766_230_000_999_999):
+        log.write(None, [b"123#0A0B", b"1FFFFFFF#"], stamp_us)  # type: ignore[arg-type]
+        for arb, data, ext in ((0x123, b"\x0a\x0b", False), (0x1FFF_FFFF, b"", True)):
+            writer.on_message_received(can.Message(timestamp=stamp_us / 1e6, arbitration_id=arb, data=data,
+                                                   is_extended_id=ext, channel="vcan0", is_rx=True))
+    log.close()
+    writer.stop()
+    assert ours.read_bytes() == theirs.read_bytes()

@@ -339,16 +339,31 @@ def test_a_client_can_join_a_busy_channel(open_client) -> None:
         thread.join(5)
 
 
-def test_send_batch_delivers_whole_and_in_order_and_corks_the_socketcand_socket(open_client) -> None:
+def test_send_batch_delivers_whole_and_in_order_in_one_write_on_the_socketcand_socket(open_client,  # noqa: ANN001
+                                                                                        monkeypatch) -> None:
     from runtime.canbus import send_batch
 
     a, b = open_client(), open_client()
-    # send_batch corks python-can's own socket: it must still be where send_batch looks for it.
-    assert isinstance(getattr(a, "_SocketCanDaemonBus__socket", None), socket.socket)
+    # send_batch writes python-can's own socket: it must still be where send_batch looks for it.
+    sock = getattr(a, "_SocketCanDaemonBus__socket", None)
+    assert isinstance(sock, socket.socket) and getattr(a, "_SocketCanDaemonBus__tcp_tune", None) is True
+    writes: list[bytes] = []
+
+    class Counting:  # the real socket, its sendall counted
+        def __getattr__(self, name: str) -> object:
+            return getattr(sock, name)
+
+        def sendall(self, data: bytes) -> None:
+            writes.append(data)
+            sock.sendall(data)
+
+    monkeypatch.setattr(a, "_SocketCanDaemonBus__socket", Counting())
     for round_ in range(50):
-        batch = [msg(0x110, bytes([round_, k])) for k in range(4)]
+        batch = [msg(0x110 + k % 2, bytes([round_, k])) for k in range(4)]
         send_batch(a, batch)
         assert keys(recv_n(b, 4)) == keys(batch)
+    assert len(writes) == 50  # one write per batch
+    assert writes[1] == b"< send 110 2 1 0 >< send 111 2 1 1 >< send 110 2 1 2 >< send 111 2 1 3 >"
     virtual = [can.Bus(interface="virtual", channel="batch"), can.Bus(interface="virtual", channel="batch")]
     try:
         send_batch(virtual[0], [msg(0x1, b"a"), msg(0x2, b"b")])  # not socketcand: frame by frame

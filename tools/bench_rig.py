@@ -25,6 +25,14 @@ it N pairs of runs, in alternating order (with, without; without, with;
 ..), and compares the medians: on a shared machine one pair is noisy.
 ``on`` or ``off``: one run.
 
+``--baseline-ref REF`` (lockstep): also runs the rig and the floor from
+the sources of git revision ``REF`` (``main``, a commit), extracted with
+``git archive`` into a temporary directory and run in a child process with
+this interpreter, first; then prints both, before (``REF``) and after
+(this tree), ticks per second, real-time factor, the plant's CAN send of a
+tick and the CPU per tick of the medium and the plant: what a change to the
+rig's own cost bought, measured in one invocation on the same machine.
+
 ``--can both`` (where ``vcan0..N-1`` exist: a Linux host, or the guest of
 ``tools.vcan_guest``) runs the rig on kernel vcan and on the userspace
 medium back to back, the same scenario, and prints both ticks/s and their
@@ -34,11 +42,16 @@ ratio (then nothing else).
 from __future__ import annotations
 
 import argparse
+import io
+import json
 import os
 import statistics
+import subprocess
 import sys
+import tarfile
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import formation_sil_native
 from hil.inprocess import run_inprocess
@@ -81,7 +94,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="the rig's CAN buses (as formation-sil run --can); both: kernel vcan and the "
                              "userspace medium back to back, their ticks/s compared (needs vcan0..N-1 and "
                              "--zenoh-security on or off)")
+    parser.add_argument("--baseline-ref", metavar="REF",
+                        help="lockstep: first run the rig and the floor from git REF's sources (e.g. main) in a "
+                             "child process, then print before (REF) and after (this tree)")
     args = parser.parse_args(argv)
+    if args.baseline_ref is not None and (args.mode != "lockstep" or args.can == "both"):
+        parser.error("--baseline-ref compares lockstep runs (give --mode lockstep and not --can both)")
     if args.pairs < 1 or (args.pairs > 1 and args.zenoh_security != "both"):
         parser.error("--pairs takes N >= 1, and more than one pair only with --zenoh-security both")
     if args.can == "both" and args.zenoh_security == "both":
@@ -89,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     scenario = load_scenario(args.scenario).with_overrides(duration_s=args.duration)
     if args.can == "both":
         return _compare_buses(scenario, args.mode, args.zenoh_security == "on")
+    before = _run_baseline(args.baseline_ref, args) if args.baseline_ref else None
     baseline = run_inprocess(scenario, progress=False)
     if args.zenoh_security == "both":
         order = [secured for i in range(args.pairs) for secured in ((True, False) if i % 2 == 0 else (False, True))]
@@ -133,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         latency = [_mean(s) for s in plant["sync_to_command_us"]]
         print(f"  SYNC sent -> command back, per robot: {', '.join(f'{v:.0f}' for v in latency)} us")
     _print_cpu(timing, rig_tick_us)
+    floor = float("nan")
     if args.mode == "lockstep" and args.floor_ticks > 0:
         floor = lockstep_can_floor(args.floor_ticks, scenario.robot_count)
         print(f"\nfloor, the same lockstep CAN path alone (medium + stock python-can clients, 4 frames per "
@@ -145,7 +165,72 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nbus load at real time (1 Mbit/s): {min(loads) * 100:.1f}..{max(loads) * 100:.1f} % per robot bus")
     if outcomes[True] and outcomes[False]:
         _print_security_cost(outcomes[True], outcomes[False], scenario.period_ns)
+    if before is not None:
+        after = _figures(outcome.record.timing, floor if args.floor_ticks > 0 else None)
+        _print_before_after(args.baseline_ref, before, after, scenario.period_ns)
     return 0
+
+
+_BASELINE = """
+import json, sys, tempfile
+from pathlib import Path
+from hil.launcher import run_rig
+from runtime.scenario import load_scenario
+from tools.bench_vcan import lockstep_can_floor
+a = json.loads(sys.argv[1])
+s = load_scenario(a["scenario"]).with_overrides(duration_s=a["duration"])
+with tempfile.TemporaryDirectory(prefix="bench_rig_baseline_") as tmp:
+    o = run_rig(s, "lockstep", Path(tmp), progress=False, can=a["can"])
+if o.record is None or o.failure:
+    sys.exit(f"baseline rig run failed: {o.failure}")
+floor = lockstep_can_floor(a["floor_ticks"], s.robot_count) if a["floor_ticks"] > 0 else None
+print(json.dumps({"timing": o.record.timing, "floor": floor}))
+"""
+
+
+def _figures(timing: dict[str, Any], floor: float | None) -> dict[str, Any]:
+    plant = timing["plant"]
+    cpu = dict(cpu_per_tick_us(timing))
+    return {"ticks_per_s": plant["ticks"] / plant["wall_s"], "can_send_us": _mean(plant.get("can_send_us")),
+            "medium_cpu_us": cpu.get("CAN medium", float("nan")), "plant_cpu_us": cpu.get("plant", float("nan")),
+            "cpu_us": sum(cpu.values()), "floor": floor}
+
+
+def _run_baseline(ref: str, args: argparse.Namespace) -> dict[str, Any]:
+    """The lockstep rig and the floor from git ``ref``'s sources, in a child process (see the module notes)."""
+    root = Path(__file__).resolve().parents[1]
+    archive = subprocess.run(["git", "-C", str(root), "archive", "--format=tar", ref], capture_output=True,
+                             check=False)
+    if archive.returncode != 0:
+        raise SystemExit(f"bench_rig: --baseline-ref {ref}: {archive.stderr.decode(errors='replace').strip()}")
+    with tempfile.TemporaryDirectory(prefix="bench_rig_ref_") as tree:
+        with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+            tar.extractall(tree, filter="data")
+        env = {**os.environ, "PYTHONPATH": tree}
+        spec = json.dumps({"scenario": args.scenario, "duration": args.duration, "floor_ticks": args.floor_ticks,
+                           "can": args.can})
+        done = subprocess.run([sys.executable, "-c", _BASELINE, spec], capture_output=True, text=True, env=env,
+                              cwd=tree, timeout=3600, check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"bench_rig: the baseline ({ref}) failed:\n{done.stderr[-3000:]}")
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    return _figures(result["timing"], result["floor"])
+
+
+def _print_before_after(ref: str, before: dict[str, Any], after: dict[str, Any], period_ns: int) -> None:
+    """Before (``ref``) and after (this tree), lockstep, measured in this invocation."""
+    rtf = period_ns * 1e-9
+    print(f"\nbefore ({ref}) and after (this tree), lockstep, the same scenario and machine, one invocation:")
+    print(f"  {'':8s} {'ticks/s':>8s} {'x real time':>12s} {'floor ticks/s':>14s} {'floor x RT':>11s} "
+          f"{'plant CAN send':>15s} {'medium CPU':>11s} {'plant CPU':>10s} {'all CPU':>9s}  (per tick, us)")
+    for label, f in (("before", before), ("after", after)):
+        floor = f["floor"] if f["floor"] is not None else float("nan")
+        print(f"  {label:8s} {f['ticks_per_s']:8.0f} {f['ticks_per_s'] * rtf:11.2f}x {floor:14.0f} "
+              f"{floor * rtf:10.2f}x {f['can_send_us']:15.0f} {f['medium_cpu_us']:11.0f} {f['plant_cpu_us']:10.0f} "
+              f"{f['cpu_us']:9.0f}")
+    ratio = after["ticks_per_s"] / before["ticks_per_s"]
+    print(f"  after / before: {ratio:.2f}x the ticks/s"
+          + (f", floor {after['floor'] / before['floor']:.2f}x" if after["floor"] and before["floor"] else ""))
 
 
 def _compare_buses(scenario: Scenario, mode: str, secured: bool) -> int:
