@@ -385,10 +385,10 @@ class FirmwareProcess:
             sync = self._take_frames(timeout_s=0.5)
             if sync is not None and sync.tick == 0:
                 break
-        # The phase rule (runtime.clock.PhaseRule): cycle k a quarter period after sample k is due, waiting
-        # for it if it is late, up to its feedback deadline.
+        # The phase rule (runtime.clock.PhaseRule): cycle k a quarter period (and this robot's share of
+        # another) after sample k is due, waiting for it if it is late, up to its feedback deadline.
         anchor_ns = monotonic_ns()  # sample 0 arrived
-        rule = PhaseRule(period)
+        rule = PhaseRule.for_robot(period, self.robot, self.scenario.robot_count)
         loop = PeriodicLoop(period, start_ns=rule.deadline_ns(anchor_ns, 0))
         last_tick = -1
         last_sample = None  # plant tick of the feedback used last (its SYNC follows it)

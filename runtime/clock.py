@@ -355,6 +355,13 @@ class PhaseRule:
     runs on stale feedback because of the rig: either the sample is there
     in time, or the miss is the rig's and is counted as such.
 
+    :meth:`for_robot` spreads a fleet's offsets over a quarter period (the
+    feedback deadline stays T/2 after the sample is due for all), in
+    the order the plant sends the robots' samples (robot k's k-th): on the
+    robots each firmware has a CPU of its own, on the rig five share two,
+    and five cycles due at one instant would queue behind each other, which
+    the figures would show as the firmware's wake-up lateness.
+
     Parameters
     ----------
     period_ns : int
@@ -387,6 +394,22 @@ class PhaseRule:
         if self.offset_ns < 0 or self.wait_ns < 0 or self.offset_ns + self.wait_ns > period_ns:
             raise ClockError(f"offset ({self.offset_ns} ns) and wait ({self.wait_ns} ns) must be >= 0 and "
                              f"together at most the period ({period_ns} ns)")
+
+    @classmethod
+    def for_robot(cls, period_ns: int, robot: int, robots: int) -> PhaseRule:
+        """The rule of robot ``robot`` of ``robots``: offset ``T/4 + robot * T / (4 robots)``, and a wait
+        up to the same feedback deadline ``T/2`` after the sample is due for every robot (the rig's
+        budget is the same for all; only the cycles' nominal starts are spread).
+
+        >>> rules = [PhaseRule.for_robot(2_000_000, k, 5) for k in range(5)]
+        >>> [r.offset_ns for r in rules], {r.offset_ns + r.wait_ns for r in rules}
+        ([500000, 600000, 700000, 800000, 900000], {1000000})
+        """
+        if not 0 <= robot < robots:
+            raise ClockError(f"robot must be in 0..{robots - 1}, got {robot}")
+        quarter = period_ns // 4
+        offset = quarter + robot * quarter // robots
+        return cls(period_ns, offset, 2 * quarter - offset)
 
     def deadline_ns(self, anchor_ns: int, cycle: int) -> int:
         """Deadline of cycle ``cycle`` [ns], on the clock of ``anchor_ns`` (sample 0's arrival)."""

@@ -36,10 +36,10 @@ def _cycle_decision(rule: PhaseRule, arrivals: list[int], cycle: int, wake_ns: i
 
 
 @given(st.lists(st.integers(0, T // 2), min_size=3, max_size=40),  # each sample's delivery after its tick
-       st.data())
-def test_an_on_time_cycle_never_sees_stale_feedback_from_a_rig_within_its_budget(delays: list[int],
+       st.integers(0, 4), st.data())
+def test_an_on_time_cycle_never_sees_stale_feedback_from_a_rig_within_its_budget(delays: list[int], robot: int,
                                                                                  data: st.DataObject) -> None:
-    rule = PhaseRule(T)
+    rule = PhaseRule.for_robot(T, robot, 5)
     arrivals = [k * T + d for k, d in enumerate(delays)]  # the plant's ticks at k * T
     anchor = arrivals[0]
     for k in range(len(arrivals)):
@@ -49,9 +49,9 @@ def test_an_on_time_cycle_never_sees_stale_feedback_from_a_rig_within_its_budget
         within_budget = arrivals[k] <= rule.feedback_deadline_ns(anchor, k)
         assert (outcome == "fresh") == within_budget
         if within_budget:
-            assert used == k  # this period's sample, never the one the last cycle used
-        # the budget: sample k delivered at most offset + wait later than sample 0 was
-        assert within_budget == (delays[k] - delays[0] <= rule.offset_ns + rule.wait_ns)
+            assert used >= k  # this period's sample (a newer one if the grid runs late), never an older one
+        # the budget, the same for every robot: sample k delivered at most T/2 later than sample 0 was
+        assert within_budget == (delays[k] - delays[0] <= T // 2)
 
 
 def test_the_old_rule_lost_cycles_that_the_new_one_keeps() -> None:
@@ -67,10 +67,17 @@ def test_the_old_rule_lost_cycles_that_the_new_one_keeps() -> None:
 
 
 def test_a_command_from_a_cycle_started_by_its_feedback_deadline_reaches_the_next_plant_tick() -> None:
-    rule = PhaseRule(T)
     first_delivery, cost = T // 4 - 1, T // 4  # sample 0 within T/4 of its tick; a cycle of at most T/4
-    for k in (0, 1, 1000):
-        assert rule.feedback_deadline_ns(first_delivery, k) + cost < (k + 1) * T
+    for robots in (1, 2, 5, 16):
+        rules = [PhaseRule.for_robot(T, r, robots) for r in range(robots)]
+        for rule in rules:
+            for k in (0, 1, 1000):
+                assert rule.feedback_deadline_ns(first_delivery, k) + cost < (k + 1) * T
+        # the fleet's deadlines spread over a quarter period, in the robots' order, none at the same instant
+        offsets = [rule.offset_ns for rule in rules]
+        assert offsets == sorted(set(offsets)) and offsets[0] == T // 4 and offsets[-1] < T // 2
+    with pytest.raises(ClockError):
+        PhaseRule.for_robot(T, 5, 5)
 
 
 def test_behind_counts_modulo_the_sync_tick_width() -> None:
@@ -118,7 +125,7 @@ def _firmware(frames: list[tuple[int, bytes]], have: int | None) -> types.Simple
     return fw
 
 
-def _await(fw: types.SimpleNamespace, anchor_ns: int, cycle: int) -> None:
+def _await(fw: types.SimpleNamespace, anchor_ns: int, cycle: int) -> None:  # robot 0 of 1: offset and wait T/4
     FirmwareProcess._await_sample(fw, PhaseRule(T), anchor_ns, cycle)  # type: ignore[arg-type]
 
 
