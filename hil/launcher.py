@@ -344,7 +344,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                             seen[child.name] = None  # gone meanwhile
                     outcome.scheduling = {"policy": rt_policy, "observed": seen,
                                           "plan": None if plan is None else {
-                                              role: dataclasses.asdict(s) for role, s in plan.items()}}
+                                              role: None if s is None else dataclasses.asdict(s)
+                                              for role, s in plan.items()}}
 
                 outcome.failure = _supervise(scenario, plant, firmware, medium_children, lines, progress,
                                              kill_robot_at, crashes, restart, on_running=observe_scheduling)
