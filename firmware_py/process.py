@@ -45,7 +45,15 @@ from firmware_py.neighbour_table import NeighbourTable
 from protocols.can_codec import Sync
 from protocols.neighbour import NeighbourState
 from runtime.canbus import open_bus, quiet_socketcand_client_logs
-from runtime.clock import PeriodicLoop, PhaseRule, mavlink_signing_epoch_10us, monotonic_ns, thread_cpu_ns
+from runtime.clock import (
+    PeriodicLoop,
+    PhaseRule,
+    mavlink_signing_epoch_10us,
+    monotonic_ns,
+    monotonic_of_stamp,
+    thread_cpu_ns,
+    wall_clock_ns,
+)
 from runtime.driver_profiles import driver_profile
 from runtime.faults import CRASH_EXIT_CODE, CrashSchedule, NeighbourFaults
 from runtime.fleet import firmware_config
@@ -110,6 +118,7 @@ class FirmwareProcess:
         self.rig_late_feedback = 0  # real time: on-time cycles whose sample the rig had not delivered by its deadline
         self.feedback_wait = LatencyStats()  # real time: a cycle waiting for its sample (runtime.clock.PhaseRule)
         self._feedback_rx_ns = 0
+        self._sync_stamp_s: float | None = None  # the bus's receive time stamp of the last SYNC taken [s, wall]
         self.ready_token: object | None = None  # the start-up barrier's liveliness token, held while running
         self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
         self.trace = TraceWriter(trace_path(args.run_dir, self.robot), self.robot, self.config.period_ns)
@@ -285,6 +294,7 @@ class FirmwareProcess:
         while msg is not None:
             decoded = self.frames.accept(msg.arbitration_id, bytes(msg.data))
             if isinstance(decoded, Sync):
+                self._sync_stamp_s = msg.timestamp
                 return decoded
             self.gate.arrived(decoded)
             if self.frames.is_feedback(decoded):
@@ -387,7 +397,9 @@ class FirmwareProcess:
                 break
         # The phase rule (runtime.clock.PhaseRule): cycle k a quarter period (and this robot's share of
         # another) after sample k is due, waiting for it if it is late, up to its feedback deadline.
-        anchor_ns = monotonic_ns()  # sample 0 arrived
+        # sample 0 arrived: when its SYNC reached the bus (its receive stamp), not when we read it
+        stamp = self._sync_stamp_s
+        anchor_ns = monotonic_of_stamp(None if not stamp else round(stamp * 1e9), wall_clock_ns(), monotonic_ns())
         rule = PhaseRule.for_robot(period, self.robot, self.scenario.robot_count)
         loop = PeriodicLoop(period, start_ns=rule.deadline_ns(anchor_ns, 0))
         last_tick = -1

@@ -63,6 +63,7 @@ __all__ = [
     "PeriodicSchedule",
     "PhaseRule",
     "monotonic_ns",
+    "monotonic_of_stamp",
     "sleep_until_ns",
     "thread_cpu_ns",
     "wall_clock_ns",
@@ -328,6 +329,30 @@ class PeriodicLoop:
 TICK_MODULUS = 1 << 32  # SYNC carries the plant's tick modulo 2^32
 
 
+def monotonic_of_stamp(stamp_ns: int | None, wall_now_ns: int, monotonic_now_ns: int,
+                       max_age_ns: int = 1_000_000_000) -> int:
+    """A receive time stamp on the wall clock, moved onto the monotonic clock [ns] (pure).
+
+    A CAN controller stamps a frame when it arrives; python-can hands that
+    stamp on (``Message.timestamp``: the kernel's on SocketCAN, the
+    medium's receipt on socketcand), on the wall clock. Read long after the
+    frame arrived (the process was busy, the frame waited in the socket),
+    the stamp still says when it arrived: ``monotonic_now - (wall_now -
+    stamp)``. A missing stamp, one in the future or older than
+    ``max_age_ns`` (a clock step, a stamp of another origin) gives
+    ``monotonic_now_ns``.
+
+    >>> monotonic_of_stamp(1_000_000_900_000, 1_000_001_000_000, 5_000_000)   # arrived 100 us ago
+    4900000
+    >>> monotonic_of_stamp(None, 1, 5_000_000), monotonic_of_stamp(2, 1, 5_000_000)
+    (5000000, 5000000)
+    """
+    if not stamp_ns:
+        return monotonic_now_ns
+    age = wall_now_ns - stamp_ns
+    return monotonic_now_ns - age if 0 <= age <= max_age_ns else monotonic_now_ns
+
+
 class PhaseRule:
     """Where a real-time firmware's cycle sits against the drivers' sampling (pure: no clock).
 
@@ -336,7 +361,9 @@ class PhaseRule:
     its grid on the arrival of sample 0 (``anchor_ns``, which is ``P_0``
     plus that sample's delivery) and, as a real controller is placed after
     its sensors' sampling, runs cycle ``k`` on the sample ``k`` that the
-    drivers took at the start of the same period:
+    drivers took at the start of the same period (the anchor is when sample
+    0's SYNC arrived on the bus, its receive time stamp, not when the
+    firmware got round to reading it: see :func:`monotonic_of_stamp`):
 
     - its deadline is ``anchor + k * T + offset`` (``offset`` T/4 by
       default: by then the sample has usually arrived, so the cycle needs

@@ -152,3 +152,12 @@ def test_a_sample_the_rig_did_not_deliver_by_the_feedback_deadline_is_the_rigs_m
     late = _firmware([], have=6)
     _await(late, anchor_ns=monotonic_ns() - 8 * T, cycle=7)
     assert late.bus.timeouts == [] and late.rig_late_feedback == 0
+
+
+def test_the_anchor_is_when_sample_0_reached_the_bus_not_when_it_was_read() -> None:
+    from runtime.clock import monotonic_of_stamp
+
+    wall, mono = 1_766_230_000_000_000_000, 50_000_000_000
+    assert monotonic_of_stamp(wall - 3_000_000, wall, mono) == mono - 3_000_000  # read 3 ms after it arrived
+    for bad in (None, 0, wall + 1, wall - 2_000_000_000):  # none, in the future, two seconds old
+        assert monotonic_of_stamp(bad, wall, mono) == mono
