@@ -245,10 +245,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--kill-robot", metavar="K@T",
                      help="fault injection (rig modes): kill robot K's firmware at simulated time T s, "
                           "0 <= T < duration")
-    run.add_argument("--rt-policy", choices=["none", "fifo"], default="none",
+    run.add_argument("--rt-policy", choices=["none", "fifo", "fifo-rig"], default="none",
                      help="rig modes: fifo runs the CAN medium, the plant and every firmware under SCHED_FIFO "
                           "(medium and plant above the firmware), memory locked, medium and plant each on a CPU "
-                          "of its own; exits 2 where that is not permitted (needs CAP_SYS_NICE or ulimit -r, "
+                          "of its own; fifo-rig the medium and the plant only (the firmware keeps the default); "
+                          "exits 2 where that is not permitted (needs CAP_SYS_NICE or ulimit -r, "
                           "CAP_IPC_LOCK or ulimit -l). Default none: the kernel's default scheduling")
     run.add_argument("--seed", type=int, help="override the scenario seed")
     run.add_argument("--out", metavar="DIR", help="run directory (default runs/<name>-<mode>-<time>)")

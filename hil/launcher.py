@@ -205,7 +205,7 @@ def check_rig_faults(scenario: Scenario, mode: str) -> None:
                             "restarted firmware rejoins at its restart tick; real time has no such tick)")
 
 
-def check_rt_policy(policy: str) -> dict[str, RtSettings] | None:
+def check_rt_policy(policy: str) -> dict[str, RtSettings | None] | None:
     """The real-time plan of ``--rt-policy`` (``runtime.realtime.rt_plan``), checked in a child
     process like the rig's (same user, capabilities and limits) before anything starts.
 
@@ -220,8 +220,9 @@ def check_rt_policy(policy: str) -> dict[str, RtSettings] | None:
         raise RigSetupError(str(exc)) from None
     if plan is None:
         return None
-    strictest = max(plan.values(), key=lambda settings: settings.priority)  # the others need no more
-    refused = probe(RtSettings(strictest.priority, None, any(s.lock_memory for s in plan.values())))
+    planned = [s for s in plan.values() if s is not None]
+    strictest = max(planned, key=lambda settings: settings.priority)  # the others need no more
+    refused = probe(RtSettings(strictest.priority, None, any(s.lock_memory for s in planned)))
     if refused is not None:
         raise RigSetupError(f"--rt-policy {policy} is not permitted here: {refused}")
     return plan
@@ -247,8 +248,9 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     took longer than the default 2 s). ``zenoh_security``: the Zenoh router
     authenticates every session and enforces access control (see the module
     docstring); False only to measure what that costs (``tools.bench_rig``).
-    ``rt_policy``: ``none`` (the default scheduling) or ``fifo`` (``runtime.realtime``: the medium,
-    the plant and every firmware under SCHED_FIFO, memory locked, pinned where it helps); refused
+    ``rt_policy``: ``none`` (the default scheduling), ``fifo`` (``runtime.realtime``: the medium,
+    the plant and every firmware under SCHED_FIFO, memory locked, pinned where it helps) or
+    ``fifo-rig`` (the medium and the plant only); refused
     before anything starts where it is not permitted (``RigSetupError``).
     """
     n = scenario.robot_count

@@ -73,8 +73,10 @@ __all__ = [
     "rt_settings_from",
 ]
 
-POLICIES = ("none", "fifo")
-"""``--rt-policy`` values: ``none`` (the kernel's default, SCHED_OTHER) or ``fifo``."""
+POLICIES = ("none", "fifo", "fifo-rig")
+"""``--rt-policy`` values: ``none`` (the kernel's default, SCHED_OTHER), ``fifo`` (the medium, the plant
+and every firmware) or ``fifo-rig`` (the medium and the plant only: the firmware, the code under test,
+keeps the default scheduling and competes with the machine's other work as it would with nothing done)."""
 
 FIFO_PRIORITIES = {"medium": 45, "plant": 44, "firmware": 40}
 """SCHED_FIFO priority of each kind of rig process (1..99, higher runs first); see the module notes."""
@@ -124,8 +126,9 @@ class RtSettings:
         return argv
 
 
-def rt_plan(policy: str, cpu_count: int | None) -> dict[str, RtSettings] | None:
-    """Settings per kind of process (``medium``, ``plant``, ``firmware``) for ``policy``; None for ``none``.
+def rt_plan(policy: str, cpu_count: int | None) -> dict[str, RtSettings | None] | None:
+    """Settings per kind of process (``medium``, ``plant``, ``firmware``) for ``policy``; None for ``none``
+    (and for the firmware with ``fifo-rig``: the default scheduling).
 
     With two or more CPUs the medium runs on the last CPU and the plant on
     the first, each never beside the other: the plant's frames go out on one
@@ -147,7 +150,7 @@ def rt_plan(policy: str, cpu_count: int | None) -> dict[str, RtSettings] | None:
     return {
         "medium": RtSettings(FIFO_PRIORITIES["medium"], (n - 1,) if pinned else None),
         "plant": RtSettings(FIFO_PRIORITIES["plant"], (0,) if pinned else None),
-        "firmware": RtSettings(FIFO_PRIORITIES["firmware"], None),
+        "firmware": RtSettings(FIFO_PRIORITIES["firmware"], None) if policy == "fifo" else None,
     }
 
 

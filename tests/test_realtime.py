@@ -55,6 +55,9 @@ def test_plan_puts_the_medium_and_plant_above_the_firmware_and_each_on_its_own_c
     assert all(s.lock_memory for s in plan.values())
     single = rt_plan("fifo", 1)
     assert single is not None and all(s.cpus is None for s in single.values())  # nothing to pin apart
+    rig_only = rt_plan("fifo-rig", 2)
+    assert rig_only is not None and rig_only["firmware"] is None  # the code under test keeps the default
+    assert rig_only["medium"] == plan["medium"] and rig_only["plant"] == plan["plant"]
     with pytest.raises(RtError, match="--rt-policy"):
         rt_plan("rr", 2)
     with pytest.raises(RtError, match="1..99"):
@@ -111,24 +114,28 @@ def test_launcher_refuses_an_unknown_policy_before_anything_runs(tmp_path) -> No
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 @pytest.mark.skipif(not _permitted(), reason="SCHED_FIFO and mlockall are not permitted to this process")
-def test_fifo_policy_runs_every_rig_process_as_planned(tmp_path) -> None:  # noqa: ANN001
-    plan = check_rt_policy("fifo")
+@pytest.mark.parametrize("policy", ["fifo", "fifo-rig"])
+def test_fifo_policy_runs_every_rig_process_as_planned(policy: str, tmp_path) -> None:  # noqa: ANN001
+    plan = check_rt_policy(policy)
     assert plan is not None
     outcome = run_rig(load_scenario().with_overrides(duration_s=1.5), "realtime", tmp_path, progress=False,
-                      rt_policy="fifo")
+                      rt_policy=policy)
     assert_all_gone(outcome.children)
     assert outcome.failure is None, outcome.failure
-    assert outcome.scheduling is not None and outcome.scheduling["policy"] == "fifo"
+    assert outcome.scheduling is not None and outcome.scheduling["policy"] == policy
     seen = outcome.scheduling["observed"]
     roles = {"vcan_medium": "medium", "plant": "plant", **{f"robot{k}": "firmware" for k in range(5)}}
     assert set(seen) == set(roles)
     for name, role in roles.items():
         settings = plan[role]
+        if settings is None:  # fifo-rig: the firmware keeps the default scheduling, its memory not locked
+            assert seen[name]["policy"] == "SCHED_OTHER" and seen[name]["locked_kb"] < 1024, (name, seen[name])
+            continue
         assert seen[name]["policy"] == "SCHED_FIFO", (name, seen[name])
         assert seen[name]["priority"] == settings.priority
         if settings.cpus is not None:
             assert seen[name]["cpus"] == sorted(settings.cpus)
-        assert seen[name]["locked_kb"] > 0  # mlockall took
+        assert seen[name]["locked_kb"] > 50_000  # mlockall took: every mapping (a Python process maps 100s of MB)
     assert outcome.record is not None
     assert outcome.record.timing["scheduling"]["observed"] == seen  # into summary.json's timing
     # the launcher itself (its routers) kept the default scheduling

@@ -1,6 +1,6 @@
 """Benchmark of real-time rig runs: with and without ``--rt-policy fifo``, on an idle and on a loaded machine.
 
-    python -m tools.bench_realtime [--duration S] [--scenario FILE] [--policy none|fifo|both]
+    python -m tools.bench_realtime [--duration S] [--scenario FILE] [--policy none|fifo|fifo-rig|both|all]
                                    [--hog off|on|both] [--out DIR]
 
 Runs ``formation-sil run --mode realtime`` (the default scenario, or
@@ -87,18 +87,19 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run (default 30)")
     parser.add_argument("--scenario", help="scenario TOML (default: the embedded default)")
-    parser.add_argument("--policy", choices=("none", "fifo", "both"), default="both")
+    parser.add_argument("--policy", choices=("none", "fifo", "fifo-rig", "both", "all"), default="both",
+                        help="--rt-policy of the runs: one, both (none and fifo, the default) or all three")
     parser.add_argument("--hog", choices=("off", "on", "both"), default="both",
                         help="a busy process per CPU beside the rig (default: without, then with)")
     parser.add_argument("--out", type=Path, help="keep the run directories here (default: temporary)")
     args = parser.parse_args(argv)
     if not 0.5 <= args.duration <= 600:
         parser.error(f"--duration must be in [0.5, 600] s, got {args.duration}")
-    policies = ["none", "fifo"] if args.policy == "both" else [args.policy]
+    policies = {"both": ["none", "fifo"], "all": ["none", "fifo", "fifo-rig"]}.get(args.policy, [args.policy])
     hogs_on = [False, True] if args.hog == "both" else [args.hog == "on"]
-    if "fifo" in policies:
+    for policy in set(policies) - {"none"}:
         try:
-            check_rt_policy("fifo")
+            check_rt_policy(policy)
         except RigSetupError as exc:
             print(f"bench_realtime: {exc}", file=sys.stderr)
             return 2
