@@ -45,10 +45,19 @@ from firmware_py.neighbour_table import NeighbourTable
 from protocols.can_codec import Sync
 from protocols.neighbour import NeighbourState
 from runtime.canbus import open_bus, quiet_socketcand_client_logs
-from runtime.clock import PeriodicLoop, mavlink_signing_epoch_10us, monotonic_ns, thread_cpu_ns
+from runtime.clock import (
+    PeriodicLoop,
+    PhaseRule,
+    mavlink_signing_epoch_10us,
+    monotonic_ns,
+    monotonic_of_stamp,
+    thread_cpu_ns,
+    wall_clock_ns,
+)
 from runtime.driver_profiles import driver_profile
 from runtime.faults import CRASH_EXIT_CODE, CrashSchedule, NeighbourFaults
 from runtime.fleet import firmware_config
+from runtime.realtime import apply_or_exit
 from runtime.rigargs import RigArgs, StopRequest, parse_rig_args
 from runtime.scenario import GAIN_KEYS, load_scenario
 from runtime.timing import LatencyStats
@@ -106,7 +115,10 @@ class FirmwareProcess:
         self.ticks_done = 0
         self.overruns = self.skipped = 0
         self.stale_cycles = 0  # real time: cycles without a new plant sample
+        self.rig_late_feedback = 0  # real time: on-time cycles whose sample the rig had not delivered by its deadline
+        self.feedback_wait = LatencyStats()  # real time: a cycle waiting for its sample (runtime.clock.PhaseRule)
         self._feedback_rx_ns = 0
+        self._sync_stamp_s: float | None = None  # the bus's receive time stamp of the last SYNC taken [s, wall]
         self.ready_token: object | None = None  # the start-up barrier's liveliness token, held while running
         self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
         self.trace = TraceWriter(trace_path(args.run_dir, self.robot), self.robot, self.config.period_ns)
@@ -282,6 +294,7 @@ class FirmwareProcess:
         while msg is not None:
             decoded = self.frames.accept(msg.arbitration_id, bytes(msg.data))
             if isinstance(decoded, Sync):
+                self._sync_stamp_s = msg.timestamp
                 return decoded
             self.gate.arrived(decoded)
             if self.frames.is_feedback(decoded):
@@ -294,6 +307,28 @@ class FirmwareProcess:
         while (msg := self.bus.recv(timeout=0.0)) is not None:
             if self.frames.is_feedback(self.frames.accept(msg.arbitration_id, bytes(msg.data))):
                 self._feedback_rx_ns = monotonic_ns()
+
+    def _await_sample(self, rule: PhaseRule, anchor_ns: int, cycle: int) -> None:
+        """Real time, the phase rule: a cycle whose sample (plant tick ``cycle``) is not complete yet waits
+        for it until its feedback deadline; not there by then, and the cycle was on time: the rig's miss."""
+        synced = self.frames.synced_sample
+        if synced is not None and rule.behind(cycle, synced[0]) == 0:
+            return
+        until = rule.feedback_deadline_ns(anchor_ns, cycle)
+        start = now = monotonic_ns()
+        while now < until:
+            msg = self.bus.recv(timeout=(until - now) * 1e-9)
+            if msg is None:
+                break
+            if self.frames.is_feedback(self.frames.accept(msg.arbitration_id, bytes(msg.data))):
+                self._feedback_rx_ns = monotonic_ns()
+            synced = self.frames.synced_sample
+            if synced is not None and rule.behind(cycle, synced[0]) == 0:
+                self.feedback_wait.add(monotonic_ns() - start)
+                return
+            now = monotonic_ns()
+        if start < until:
+            self.rig_late_feedback += 1
 
     def _send(self, right_v: float, left_v: float) -> None:
         for arb, data in self.frames.command_frames(right_v, left_v, enable=self.core.armed):
@@ -360,8 +395,13 @@ class FirmwareProcess:
             sync = self._take_frames(timeout_s=0.5)
             if sync is not None and sync.tick == 0:
                 break
-        # Run a quarter period behind the plant's ticks, so each cycle finds that tick's feedback.
-        loop = PeriodicLoop(period, start_ns=monotonic_ns() + period // 4)
+        # The phase rule (runtime.clock.PhaseRule): cycle k a quarter period (and this robot's share of
+        # another) after sample k is due, waiting for it if it is late, up to its feedback deadline.
+        # sample 0 arrived: when its SYNC reached the bus (its receive stamp), not when we read it
+        stamp = self._sync_stamp_s
+        anchor_ns = monotonic_of_stamp(None if not stamp else round(stamp * 1e9), wall_clock_ns(), monotonic_ns())
+        rule = PhaseRule.for_robot(period, self.robot, self.scenario.robot_count)
+        loop = PeriodicLoop(period, start_ns=rule.deadline_ns(anchor_ns, 0))
         last_tick = -1
         last_sample = None  # plant tick of the feedback used last (its SYNC follows it)
         for tick, deadline_ns, wake_ns in loop:
@@ -369,6 +409,7 @@ class FirmwareProcess:
                 break
             self.wake_lateness.add(wake_ns - deadline_ns)
             self._drain_frames()
+            self._await_sample(rule, anchor_ns, tick)
             synced = self.frames.synced_sample  # the latest complete tick: both wheels, then its SYNC
             if synced is None:
                 continue
@@ -408,6 +449,7 @@ class FirmwareProcess:
             "robot": self.robot, "mode": self.args.mode, "ticks": self.ticks_done, "cpu_s": self.loop_cpu_s,
             "restarted_at_tick": None if self.resumed_from is None else self.joined_ns // self.config.period_ns,
             "overruns": self.overruns, "skipped_cycles": self.skipped, "stale_feedback_cycles": self.stale_cycles,
+            "rig_late_feedback_cycles": self.rig_late_feedback, "feedback_wait_us": self.feedback_wait.summary(),
             "wake_lateness_us": self.wake_lateness.summary(),
             "compute_us": self.compute.summary(),
             "neighbour_wait_us": self.neighbour_wait.summary(),
@@ -452,6 +494,7 @@ class FirmwareProcess:
 def main(argv: list[str] | None = None) -> int:
     StopRequest.install()
     args = parse_rig_args(argv, "python -m firmware_py.process", needs_robot=True)
+    apply_or_exit(args.rt, f"robot {args.robot}")  # before any bus, session or thread is opened
     fw = FirmwareProcess(args)
     try:
         # Ready once this session sees every robot's link (their subscriptions are in place).
