@@ -33,6 +33,7 @@ from typing import Any
 
 import can
 import numpy as np
+import zenoh
 
 from firmware_py.driver_watch import DriverWatch
 from firmware_py.feedback_gate import FeedbackGate
@@ -61,9 +62,13 @@ MAVLINK_SERVICE_HZ = 100.0  # how often the ground link is serviced (simulated t
 
 
 class FirmwareProcess:
-    """Wires one robot's ports (CAN bus, Zenoh) to its ``FirmwareCore``."""
+    """Wires one robot's ports (CAN bus, Zenoh) to its ``FirmwareCore``.
 
-    def __init__(self, args: RigArgs) -> None:
+    ``bus`` and ``session``: ports opened by the caller (``firmware_py.standalone``: any bus,
+    any router); by default the rig's, from ``args``.
+    """
+
+    def __init__(self, args: RigArgs, bus: can.BusABC | None = None, session: zenoh.Session | None = None) -> None:
         assert args.robot is not None
         self.args = args
         self.robot = args.robot
@@ -81,8 +86,8 @@ class FirmwareProcess:
         self.codec = profile.codec()
         self.frames = profile.firmware_frames(self.codec)
         quiet_socketcand_client_logs()
-        self.bus = open_bus(args.bus_config(self.robot))
-        self.session = open_client(args.router_port, credential=args.zenoh_credential())
+        self.bus = open_bus(args.bus_config(self.robot)) if bus is None else bus
+        self.session = open_client(args.router_port, credential=args.zenoh_credential()) if session is None else session
         self.link = NeighbourLink(self.session, self.robot, reliable=args.mode == "lockstep",
                                   cell_size_m=self.scenario.bounds.l_max_m)
         self.presence = PresenceWatcher(self.session)

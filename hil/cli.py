@@ -9,6 +9,8 @@
     formation-sil bench               # controller step time and real-time factor
     formation-sil mcap DIR            # the run directory as one MCAP file for Foxglove
     formation-sil replay DIR --can K  # a run's candump logs played back onto CAN buses
+    formation-sil firmware --robot K --can socketcan:can0 --zenoh tcp/HOST:PORT   # one robot's firmware alone
+    formation-sil plant --can socketcan:vcan [--robots LIST] [--router tcp/127.0.0.1:PORT]  # the plant alone
 
 Exit status: 0 on success; 1 when ``--require-pass`` is given and an
 objective failed (or could not be evaluated: the run was too short); 2 on
@@ -211,6 +213,10 @@ FORWARDED = {
     "bench": ("tools.bench", "controller step time and in-process real-time factor"),
     "mcap": ("hil.mcap_export", "write a run directory as one MCAP file for Foxglove (DIR [--out FILE] [--no-can])"),
     "replay": ("hil.replay", "play a run's candump logs back onto CAN buses (DIR --can medium|socketcan)"),
+    "firmware": ("firmware_py.standalone", "one robot's firmware alone against the drivers on its bus "
+                 "(--robot K --can socketcan:can0 --zenoh tcp/HOST:PORT [--arm])"),
+    "plant": ("plant.standalone", "the plant alone, in real time, for standalone firmware "
+              "(--can socketcan:vcan [--robots 1,2] [--router tcp/127.0.0.1:PORT])"),
 }
 
 

@@ -45,9 +45,13 @@ PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
 
 
 class PlantRig:
-    """The plant with its drivers and buses: one tick's frame traffic, in either mode."""
+    """The plant with its drivers and buses: one tick's frame traffic, in either mode.
 
-    def __init__(self, args: RigArgs) -> None:
+    ``buses``: robot k's bus at index k, opened by the caller (``plant.standalone``); by default
+    the rig's, from ``args``.
+    """
+
+    def __init__(self, args: RigArgs, buses: list[can.BusABC] | None = None) -> None:
         self.args = args
         self.scenario = scenario = load_scenario(args.scenario)
         profile = driver_profile(scenario)
@@ -56,7 +60,7 @@ class PlantRig:
         self.plant = build_plant(scenario)
         self.drivers = [profile.plant_drivers(codec) for _ in range(n)]
         quiet_socketcand_client_logs()
-        self.buses = [open_bus(args.bus_config(k)) for k in range(n)]
+        self.buses = [open_bus(args.bus_config(k)) for k in range(n)] if buses is None else buses
         self.can_faults = CanFaults.for_scenario(scenario)  # None: no CAN fault in the scenario
         self.crashes = CrashSchedule(scenario)
         self.driver_faults = DriverFaultSchedule(scenario)

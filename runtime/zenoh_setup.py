@@ -104,6 +104,7 @@ __all__ = [
     "ZenohSetupError",
     "client_config",
     "free_loopback_port",
+    "open_client_at",
     "load_credential",
     "loopback_endpoint",
     "open_client",
@@ -545,6 +546,25 @@ def open_client(router_port: int, *, credential: Credential | None = None,
         or wrong credentials, a certificate that does not verify).
     """
     return zenoh.open(client_config(router_port, credential=credential, tls=tls))
+
+
+def open_client_at(endpoint: str, *, credential: Credential | None = None) -> zenoh.Session:
+    """Open a client session to the router at ``endpoint`` (``tcp/HOST:PORT``), any host: the
+    standalone firmware's link to a router on another machine (a ``zenohd``, or the one a
+    standalone plant hosts). Listens on nothing, no scouting (multicast or gossip): it talks to
+    that one endpoint only. Over a network, prefer ``tls/...`` with a router set up as the README's
+    "Across machines: TLS" says.
+
+    Raises
+    ------
+    zenoh.ZError
+        If zenoh refuses the endpoint, no router answers there, or it refuses the session.
+    """
+    settings = _confined_settings("client", [], [endpoint])
+    if credential is not None:
+        settings["transport/auth/usrpwd/user"] = credential.user
+        settings["transport/auth/usrpwd/password"] = credential.password
+    return zenoh.open(_config(settings))
 
 
 class ZenohRouter:

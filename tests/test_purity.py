@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = {"can", "zenoh", "pymavlink", "time", "os", "logging", "socket", "subprocess", "threading",
              "asyncio", "multiprocessing", "signal", "select", "random"}
 # The process entry points and the Zenoh port are the I/O layer around the pure code.
-IO_LAYER = {"process.py", "neighbour_link.py", "mavlink_port.py"}
+IO_LAYER = {"process.py", "standalone.py", "neighbour_link.py", "mavlink_port.py"}
 
 
 def _pure_files(package: str) -> list[Path]:
