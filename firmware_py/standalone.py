@@ -95,6 +95,12 @@ class StandaloneFirmware(FirmwareProcess):
         self.sent = {"commands": 0, "stop_frames": 0, "withheld": 0}
         self.disarmed_by_silence = 0
 
+    def set_armed(self, armed: bool) -> None:
+        """Arm or disarm the law and, with MAVLink, what the vehicle reports (its HEARTBEAT's armed flag)."""
+        self.core.set_armed(armed)
+        if self.ground is not None:
+            self.ground.vehicle.armed = armed
+
     # ----- the bus -----
     def _take(self, block_s: float = 0.0) -> None:
         """Every frame waiting (the first one waited for up to ``block_s``): drivers heard, feedback."""
@@ -256,7 +262,7 @@ class StandaloneFirmware(FirmwareProcess):
         silent = self.driver_names(self.drivers_heard.silent(now_ns))
         print(f"robot {self.robot}: {silent} silent for more than {self.silence_s:g} s: disarmed, "
               "a stop frame to the others", file=sys.stderr, flush=True)
-        self.core.set_armed(False)
+        self.set_armed(False)
         self.disarmed_by_silence += 1
         if self.ground is not None:
             self.ground.announce(f"Motor driver silent: disarmed ({silent})"[:50], critical=True)
@@ -372,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     status = 0
     try:
         if not a.arm:
-            fw.core.set_armed(False)
+            fw.set_armed(False)
         print(f"robot {a.robot}: on {can_spec}, router {endpoint}, {scenario.drivers.profile} drivers, "
               f"{'ARMED' if a.arm else 'disarmed (arm it over MAVLink)'}; records in {out}", file=sys.stderr,
               flush=True)
