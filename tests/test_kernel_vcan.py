@@ -190,3 +190,56 @@ def test_replay_of_the_rigs_candump_log_onto_kernel_vcan(rig: RigRun) -> None:
     """``formation-sil replay --can socketcan`` plays the rig's vcan0 log onto the kernel's vcan0: a socket
     there receives every frame, in order, at about the recorded pace (``replay_checks``)."""
     check_replay_onto_socketcan(rig.out, "vcan0")
+
+
+@pytest.mark.slow
+def test_standalone_plant_and_firmware_commands_on_kernel_vcan_meet_i_and_ii(tmp_path: Path) -> None:
+    """``formation-sil plant`` (hosting the router) and three ``formation-sil firmware``, started here
+    rather than by the launcher, on ``vcan0..2`` with python-can's ``socketcan``: each firmware runs
+    1.5 s on its own clock and stops by itself (exit 0), the plant stops on SIGTERM (143); its
+    truth.csv shows the drivers driven and meets (i) connectivity and (ii) no collision."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from hil.metrics import evaluate
+    from runtime.zenoh_setup import free_loopback_port
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(Path(__file__).resolve().parents[1]), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def start(name: str, *argv: str | Path) -> subprocess.Popen[bytes]:
+        with open(tmp_path / f"{name}.log", "wb") as log:
+            procs.append(subprocess.Popen([sys.executable, "-m", "hil.cli", *map(str, argv)], stdout=log,
+                                          stderr=log, env=env))
+        return procs[-1]
+
+    try:
+        plant = start("plant", "plant", "--scenario", SCENARIO_FILE, "--can", "socketcan:vcan", "--router", endpoint,
+                      "--out", tmp_path / "plant", "--duration", "600")
+        # A guest is slow and its two CPUs are busy with four processes: a driver is silent only after 2 s.
+        firmware = [start(f"fw{k}", "firmware", "--robot", str(k), "--scenario", SCENARIO_FILE, "--can",
+                          f"socketcan:vcan{k}", "--zenoh", endpoint, "--arm", "--no-mavlink", "--duration", "1.5",
+                          "--driver-silence", "2", "--wait", "400", "--out", tmp_path / f"fw{k}")
+                    for k in range(ROBOTS)]
+        codes = [p.wait(500) for p in firmware]
+        assert codes == [0] * ROBOTS, [(tmp_path / f"fw{k}.log").read_text() for k in range(ROBOTS)]
+        plant.send_signal(signal.SIGTERM)
+        assert plant.wait(120) == 143, (tmp_path / "plant.log").read_text()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(10)
+    columns, truth = read_truth_csv(tmp_path / "plant" / "truth.csv")
+    voltages = truth[:, [c for c, name in enumerate(columns) if name.startswith("u")]]
+    assert abs(voltages).max() > 1.0  # the firmware drove the plant's drivers
+    objectives = evaluate(load_scenario(SCENARIO_FILE), truth)["objectives"]
+    assert objectives["i_connectivity"]["pass"], objectives["i_connectivity"]
+    assert objectives["ii_collision"]["pass"], objectives["ii_collision"]
+    for k in range(ROBOTS):
+        log = read_candump(tmp_path / f"fw{k}" / "can" / f"vcan{k}.log")
+        assert {m.is_rx for m in log} == {True, False}  # what it heard and what it sent
