@@ -8,6 +8,7 @@ README's table without a line here fails ``test_every_readme_command_is_covered`
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import subprocess
@@ -42,7 +43,12 @@ SHORT_RUNS: dict[str, tuple[list[str], str]] = {
                          r"lockstep CAN path, 2 robots x 50 ticks"),
     "tools.bench_zenoh": (["--robots", "2", "--ticks", "50", "--warmup", "10"], r"ticks/s \(slowest robot"),
     "tools.bench_scale": (["--fleets", "2", "--seconds", "0.5"], r"\n +2 +[0-9.]+ / +[0-9.]+"),
+    # On a medium started here (and, for the firmware, a router): the plant runs 0.2 s and exits 0; the
+    # firmware, with no driver on its bus, sends nothing and gives up after --wait (exit 3, named below).
+    "formation-sil plant": (["--duration", "0.2"], r""),
+    "formation-sil firmware": (["--robot", "1", "--no-mavlink", "--arm", "--wait", "1"], r""),
 }
+EXIT_STATUS = {"formation-sil firmware": 3}  # what a command run alone, as here, exits with; 0 if not named
 
 
 def readme_commands() -> list[str]:
@@ -84,11 +90,28 @@ def test_readme_command_runs(command: str, run_dir: Path, tmp_path: Path) -> Non
         args = [str(run_dir), "--out", str(tmp_path / "run.mcap")]
     elif command == "formation-sil run":
         args = [*args, "--out", str(tmp_path / "run")]
-    done = subprocess.run(head + args, capture_output=True, text=True, timeout=240, cwd=tmp_path)
-    assert done.returncode == 0, f"{' '.join(head + args)} exited {done.returncode}:\n{done.stderr[-3000:]}"
+    with contextlib.ExitStack() as stack:
+        if command in ("formation-sil plant", "formation-sil firmware"):
+            from hil.vcan_medium import VcanMedium
+            from runtime.zenoh_setup import ZenohRouter
+
+            medium = stack.enter_context(VcanMedium())
+            can = f"socketcand:127.0.0.1:{medium.port}:vcan"
+            if command == "formation-sil plant":
+                args = [*args, "--can", can, "--out", str(tmp_path / "plant")]
+            else:
+                router = stack.enter_context(ZenohRouter())
+                args = [*args, "--can", f"{can}1", "--zenoh", router.endpoint, "--out", str(tmp_path / "fw")]
+        done = subprocess.run(head + args, capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    status = EXIT_STATUS.get(command, 0)
+    assert done.returncode == status, f"{' '.join(head + args)} exited {done.returncode}:\n{done.stderr[-3000:]}"
     assert re.search(expected, done.stdout), f"{command}: {expected!r} not in its output:\n{done.stdout[-3000:]}"
     if command == "formation-sil mcap":
         assert (tmp_path / "run.mcap").stat().st_size > 0
+    if command == "formation-sil plant":
+        assert (tmp_path / "plant" / "truth.csv").read_text().count("\n") > 50  # 0.2 s at 500 Hz, and the header
+    if command == "formation-sil firmware":
+        assert "no frame from the right driver, the left driver in 1 s" in done.stderr
     if command == "formation-sil run":  # the build the install made is the one that ran
         summary = json.loads((tmp_path / "run" / "summary.json").read_text())
         assert summary["build"] == formation_sil_native.status()
