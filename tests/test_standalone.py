@@ -73,6 +73,52 @@ def test_bad_input_is_one_line_and_exit_2(argv: tuple[str | Path, ...], says: st
     assert done.stdout == ""
 
 
+def test_doctests_of_the_standalone_modules() -> None:
+    import doctest
+
+    import firmware_py.driver_presence
+    import runtime.standalone
+
+    for module in (firmware_py.driver_presence, runtime.standalone):
+        result = doctest.testmod(module)
+        assert result.attempted > 0 and result.failed == 0, module.__name__
+
+
+def test_driver_presence_rules() -> None:
+    """Commands only while both drivers are live; stop frames to any driver ever heard; a frame's
+    drivers read from the decoded frame (reference: both; VESC: its wheel)."""
+    from firmware_py.driver_presence import DriverPresence, FeedbackFreshness, addressed_wheels
+    from protocols.can_codec import VoltageCommand, WheelFeedback
+    from protocols.vesc_codec import SetDuty, VescStatus, VescStatus5
+
+    both = (Wheel.RIGHT, Wheel.LEFT)
+    assert addressed_wheels(VoltageCommand(0.0, 0.0, 0, False)) == both
+    assert addressed_wheels(SetDuty(Wheel.LEFT, 0.0)) == (Wheel.LEFT,)
+    p = DriverPresence(silence_ns=100)
+    assert not p.may_stop(both) and not p.may_command((Wheel.RIGHT,), 0)
+    p.heard(Wheel.RIGHT, 0)
+    assert not p.may_command((Wheel.RIGHT,), 10)  # the left driver unheard: nothing drives
+    assert p.may_stop(both) and not p.may_stop((Wheel.LEFT,))
+    p.heard(Wheel.LEFT, 50)
+    assert p.may_command((Wheel.RIGHT,), 100) and not p.may_command((Wheel.RIGHT,), 101)  # right silent at 101
+    f = FeedbackFreshness()
+    f.arrived(WheelFeedback(Wheel.RIGHT, 0, 0.0, 0), 1.0)
+    assert not f.complete()
+    f.arrived(WheelFeedback(Wheel.LEFT, 0, 0.0, 0), 1.5)
+    assert f.complete() and f.take() == 1.5 and not f.complete()
+    v = FeedbackFreshness()  # a VESC wheel sends two kinds: both must be renewed
+    for wheel in both:
+        v.arrived(VescStatus(wheel, 0, 0.0, 0.0), 2.0)
+        v.arrived(VescStatus5(wheel, 0, 12.0), 2.0)
+    v.take()
+    for wheel in both:
+        v.arrived(VescStatus(wheel, 0, 0.0, 0.0), 3.0)
+    assert not v.complete()
+    v.arrived(VescStatus5(Wheel.RIGHT, 0, 12.0), 3.0)
+    v.arrived(VescStatus5(Wheel.LEFT, 0, 12.0), 3.0)
+    assert v.complete()
+
+
 # ----------------------------------------------------------------------------------------------
 # Drivers the test plays on the medium
 
