@@ -184,7 +184,9 @@ class RecordedBus(can.BusABC):
 
     Wraps an open bus (``inner``, owned from now on: :meth:`shutdown` closes both). Received
     frames keep the time stamp the interface gave them; sent frames are stamped with the wall
-    clock when sent (the candump logs' clock) and marked ``T`` (transmitted) in the log.
+    clock when sent (the candump logs' clock) and marked ``T`` (transmitted) in the log, received
+    ones ``R``: the direction is this process's (python-can's ``socketcan`` marks every frame on a
+    vcan ``is_rx=False``, the kernel flagging frames from any local socket as locally sent).
 
     Parameters
     ----------
@@ -206,6 +208,7 @@ class RecordedBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self._inner.recv(timeout=timeout)
         if msg is not None:
+            msg.is_rx = True  # received by this process, whatever the interface says (see the class notes)
             self._log.on_message_received(msg)
         return msg, False
 
