@@ -14,6 +14,14 @@ watchdog takes over); integrate to k+1. Real time: the same per tick, on
 absolute deadlines of the monotonic clock, applying whatever command
 arrived last. Writes ``truth.csv`` and ``timing/plant.json``; prints
 ``PROGRESS <tick> <t_s>`` lines for the launcher.
+
+``--robots 0,1,2``: the plant of one host of a fleet spread over several (``hil.host``): the drivers,
+buses and ``truth.csv`` columns of those robots only, the others' being another host's. Its physics
+still steps the whole fleet's state (the others held at zero volts, their columns dropped): the
+fleet's dynamics are a few dense products over block-diagonal matrices, and a product over a
+smaller matrix rounds a robot's rows differently (BLAS groups the sums by column position), so
+only the fleet-wide layout gives a robot's columns bit for bit the single-host plant's
+(``tests/test_plant.py``); the per-robot work (drivers, frames, buses) is the subset's.
 """
 
 from __future__ import annotations
@@ -48,8 +56,10 @@ PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
 class PlantRig:
     """The plant with its drivers and buses: one tick's frame traffic, in either mode.
 
-    ``buses``: robot k's bus at index k, opened by the caller (``plant.standalone``); by default
-    the rig's, from ``args``.
+    ``args.robots``: the robots whose drivers, buses and truth columns this plant has (default all);
+    the physics steps every robot of the fleet (see the module docstring). ``buses``: the bus of
+    ``robots[i]`` at index i, opened by the caller (``plant.standalone``); by default the rig's, from
+    ``args``. Per-robot lists (``drivers``, ``alive``, ``missing`` ..) follow ``robots``.
     """
 
     def __init__(self, args: RigArgs, buses: list[can.BusABC] | None = None) -> None:
@@ -57,11 +67,17 @@ class PlantRig:
         self.scenario = scenario = load_scenario(args.scenario)
         profile = driver_profile(scenario)
         self.codec = codec = profile.codec()
-        self.n = n = scenario.robot_count
+        self.n = scenario.robot_count
+        self.robots = robots = list(range(self.n)) if args.robots is None else list(args.robots)
+        n = len(robots)
+        if not all(0 <= k < self.n for k in robots):
+            raise ValueError(f"robots {robots}: the scenario has robots 0..{self.n - 1}")
         self.plant = build_plant(scenario)
         self.drivers = [profile.plant_drivers(codec) for _ in range(n)]
         quiet_socketcand_client_logs()
-        self.buses = [open_bus(args.bus_config(k)) for k in range(n)] if buses is None else buses
+        self.buses = [open_bus(args.bus_config(k)) for k in robots] if buses is None else buses
+        if len(self.buses) != n:
+            raise ValueError(f"{len(self.buses)} buses for robots {robots}")
         self.can_faults = CanFaults.for_scenario(scenario)  # None: no CAN fault in the scenario
         self.crashes = CrashSchedule(scenario)
         self.driver_faults = DriverFaultSchedule(scenario)
@@ -70,8 +86,11 @@ class PlantRig:
         self.rejoined: list[int] = []  # ticks at which a restarted firmware rejoined
         self.cmd_ids = profile.command_ids(codec)
         self.period_ns = scenario.period_ns
-        self.truth = np.empty((scenario.ticks, 1 + 9 * n))
-        self.applied = np.zeros((n, 2))
+        # columns of truth.csv: t, then each of our robots' nine (plant.simulator.truth_columns)
+        self.columns = [0, *(1 + 9 * k + c for k in robots for c in range(9))]
+        self.truth = np.empty((scenario.ticks, len(self.columns)))
+        self._row = np.empty(1 + 9 * self.n)
+        self.applied = np.zeros((self.n, 2))  # the fleet's: another host's robots at zero volts
         self.alive = [True] * n
         self.missing = [0] * n
         self.latency = [LatencyStats() for _ in range(n)]
@@ -96,8 +115,8 @@ class PlantRig:
         extended = self.codec.is_extended
         sync = _msg(*self.codec.encode(Sync(wrap_uint32(tick), wrap_uint32(now_ns // 1000))))
         faults = self.can_faults
-        for k, bus in enumerate(self.buses):
-            driver = self.drivers[k]
+        for i, (k, bus) in enumerate(zip(self.robots, self.buses, strict=True)):
+            driver = self.drivers[i]
             if self.driver_faults:
                 driver.set_over_current(self.driver_faults.over_current(k, tick))
             frames = driver.tick_frames(tick, now_ns, counts[k], currents[k], speeds[k])
@@ -106,25 +125,25 @@ class PlantRig:
             batch = [_msg(arb, data, extended(arb)) for arb, data in frames]
             batch.append(sync)
             send_batch(bus, batch)
-            self.sent_ns[k] = monotonic_ns()
+            self.sent_ns[i] = monotonic_ns()
         self.can_send.add(monotonic_ns() - t1)
 
     def await_commands(self, tick: int, timeout_s: float) -> None:
         """Lockstep: every live robot's command of this tick; a silent one is marked dead."""
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
-        for k, bus in enumerate(self.buses):
+        for i, (k, bus) in enumerate(zip(self.robots, self.buses, strict=True)):
             down = self.crashes.down(k, tick)  # an injected crash: no command is coming, nothing to wait for
-            received = _await_command(bus, self.cmd_ids, timeout_s if self.alive[k] and not down else 0.0)
+            received = _await_command(bus, self.cmd_ids, timeout_s if self.alive[i] and not down else 0.0)
             commands = received if self.can_faults is None else self.can_faults[k].to_driver(tick, received)
             for frame in commands:
-                self.drivers[k].receive(*frame, now_ns)  # a refused one is counted there
+                self.drivers[i].receive(*frame, now_ns)  # a refused one is counted there
             if received:
-                self.latency[k].add(monotonic_ns() - self.sent_ns[k])
+                self.latency[i].add(monotonic_ns() - self.sent_ns[i])
                 continue
-            self.missing[k] += 1
-            if self.alive[k] and not down:
-                self.alive[k] = False
+            self.missing[i] += 1
+            if self.alive[i] and not down:
+                self.alive[i] = False
                 print(f"plant: no voltage command from robot {k} at tick {tick}; its driver watchdog "
                       "takes over", file=sys.stderr, flush=True)
         self.command_wait.add(monotonic_ns() - t0)
@@ -135,7 +154,7 @@ class PlantRig:
         if self.ready_watch is None:
             return
         for k, crash in self.crashes.crashes.items():
-            if crash.restart_tick != tick:
+            if crash.restart_tick != tick or k not in self.robots:  # another host's robot: its plant waits
                 continue
             deadline = time.monotonic() + timeout_s
             while True:
@@ -148,37 +167,43 @@ class PlantRig:
                 if time.monotonic() > deadline or StopRequest.requested:
                     print(f"plant: robot {k} not back by tick {tick}; its driver watchdog keeps it stopped",
                           file=sys.stderr, flush=True)
-                    self.alive[k] = False
+                    if k in self.robots:
+                        self.alive[self.robots.index(k)] = False
                     break
                 time.sleep(0.01)
 
     def drain_commands(self, tick: int) -> None:
         """Real time: take whatever commands arrived since the last tick."""
         now_ns = tick * self.period_ns
-        for k, bus in enumerate(self.buses):
+        for i, (k, bus) in enumerate(zip(self.robots, self.buses, strict=True)):
             commands = _drain_commands(bus, self.cmd_ids)
             if self.can_faults is not None:
                 commands = self.can_faults[k].to_driver(tick, commands)
-            valid = [self.drivers[k].receive(*frame, now_ns) for frame in commands]
+            valid = [self.drivers[i].receive(*frame, now_ns) for frame in commands]
             if not any(valid):
-                self.missing[k] += 1
+                self.missing[i] += 1
 
     def integrate(self, tick: int) -> None:
         """Apply the drivers' outputs, record the truth row of ``tick``, step to ``tick + 1``."""
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
-        for k, driver in enumerate(self.drivers):
+        for k, driver in zip(self.robots, self.drivers, strict=True):
             self.applied[k] = driver.output(now_ns)
-        self.plant.truth_row(self.applied, out=self.truth[tick])
+        if len(self.robots) == self.n:
+            self.plant.truth_row(self.applied, out=self.truth[tick])
+        else:
+            self.truth[tick] = self.plant.truth_row(self.applied, out=self._row)[self.columns]
         self.plant.step(self.applied)
         self.physics.add(monotonic_ns() - t0 + self.physics_ns)
         self.done = tick + 1
 
     def write(self, wall_s: float, cpu_s: float) -> None:
-        write_truth_csv(self.args.run_dir / "truth.csv", truth_columns(self.n), self.truth[: self.done])
+        columns = truth_columns(self.n)
+        write_truth_csv(self.args.run_dir / "truth.csv", [columns[c] for c in self.columns], self.truth[: self.done])
         timing_dir = self.args.run_dir / "timing"
         timing_dir.mkdir(parents=True, exist_ok=True)
         (timing_dir / "plant.json").write_text(json.dumps({
+            "robots": self.robots,
             "ticks": self.done, "wall_s": wall_s, "cpu_s": cpu_s, "mode": self.args.mode, "late_ticks": self.late_ticks,
             "missing_commands": self.missing,
             "watchdog_trips": [d.watchdog_trips for d in self.drivers],

@@ -30,7 +30,6 @@ that does not exist, a router that cannot listen): one line, exit status 2.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -38,7 +37,6 @@ from pathlib import Path
 import can
 
 from plant.process import PlantRig, _realtime_ticks
-from plant.simulator import truth_columns
 from runtime.clock import monotonic_ns
 from runtime.rigargs import RigArgs, StopRequest
 from runtime.scenario import DRIVER_PROFILES, Scenario, ScenarioError, load_scenario
@@ -51,7 +49,6 @@ from runtime.standalone import (
     parse_can,
     parse_endpoint,
 )
-from runtime.truth_csv import write_truth_csv
 from runtime.zenoh_setup import LOOPBACK_HOST, ZenohRouter, ZenohSetupError
 
 PROG = "formation-sil plant"
@@ -124,11 +121,7 @@ def run(rig: PlantRig, robots: list[int], out: Path) -> None:
                 print(f"plant: t = {rig.done * rig.period_ns * 1e-9:.1f} s", file=sys.stderr, flush=True)
     finally:
         rig.close()
-        rig.write(time.monotonic() - start_wall, time.process_time() - start_cpu)
-        if len(robots) < rig.n:  # real robots have no truth here
-            columns = truth_columns(rig.n)
-            keep = [0, *(1 + 9 * k + c for k in robots for c in range(9))]
-            write_truth_csv(out / "truth.csv", [columns[i] for i in keep], rig.truth[: rig.done][:, keep])
+        rig.write(time.monotonic() - start_wall, time.process_time() - start_cpu)  # our robots' columns only
     print(f"plant: {rig.done} ticks ({rig.done * rig.period_ns * 1e-9:.3f} s); truth in {out / 'truth.csv'}",
           file=sys.stderr, flush=True)
 
@@ -143,11 +136,8 @@ def main(argv: list[str] | None = None) -> int:
         spec = parse_can(a.can)
         router_port = None if a.router is None else _router_port(parse_endpoint(a.router, "--router"))
         configs = {k: spec.bus_config(str(k)) for k in robots}
-        for k in range(scenario.robot_count):
-            if k in configs:
-                buses.append(open_checked_bus(spec, configs[k]))
-            else:  # a real robot: no bus of ours; python-can's virtual bus, which no one else joins, takes our frames
-                buses.append(can.Bus(interface="virtual", channel=f"formation-sil-absent-{os.getpid()}-{k}"))
+        for k in robots:  # a real robot has no bus of ours (nor drivers, nor truth columns)
+            buses.append(open_checked_bus(spec, configs[k]))
         router = None if router_port is None else ZenohRouter(router_port).open()
     except (StandaloneError, ScenarioError, ZenohSetupError) as exc:
         for bus in buses:
@@ -157,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(scenario.to_toml())
     args = RigArgs(scenario=out / "scenario.toml", run_dir=out, mode="realtime", router_port=router_port or 0,
-                   can_interface=spec.interface, can_port=spec.port, channel_prefix=spec.channel)
+                   can_interface=spec.interface, can_port=spec.port, channel_prefix=spec.channel,
+                   robots=tuple(robots))
     try:
         rig = PlantRig(args, buses=buses)
         print(f"plant: robots {robots} on {spec} ({', '.join(c.channel for c in configs.values())}), "

@@ -42,6 +42,7 @@ class RigArgs:
     zenoh_credentials: Path | None = None  # this process's credentials file; None: a router without security
     restart: bool = False  # a firmware restarted by the launcher after an injected crash (runtime.faults)
     rt: RtSettings | None = None  # SCHED_FIFO priority, CPUs, memory lock (runtime.realtime); None: the default
+    robots: tuple[int, ...] | None = None  # the plant: only these robots' drivers and buses (a host of a fleet)
 
     def bus_config(self, robot: int) -> BusConfig:
         """The bus of robot ``robot``: ``vcan{robot}`` on the medium, or a kernel SocketCAN interface."""
@@ -80,6 +81,8 @@ class RigArgs:
             argv.append("--restart")
         if self.rt is not None:
             argv += self.rt.to_argv()
+        if self.robots is not None:
+            argv += ["--robots", ",".join(str(k) for k in self.robots)]
         return argv
 
 
@@ -103,6 +106,8 @@ def parse_rig_args(argv: list[str] | None, prog: str, needs_robot: bool) -> RigA
                         help="this process's Zenoh user and password (a JSON file of mode 0600)")
     parser.add_argument("--restart", action="store_true",
                         help="firmware restarted after an injected crash: resume from its checkpoint")
+    parser.add_argument("--robots", metavar="LIST",
+                        help="the plant: only these robots' drivers, buses and truth (comma-separated)")
     add_rt_arguments(parser)
     a = parser.parse_args(argv)
     try:
@@ -114,9 +119,17 @@ def parse_rig_args(argv: list[str] | None, prog: str, needs_robot: bool) -> RigA
     for name in ("ready_timeout", "command_timeout"):
         if not getattr(a, name) > 0:
             parser.error(f"--{name.replace('_', '-')} must be a positive number of seconds, got {getattr(a, name)}")
+    robots = None
+    if a.robots is not None:
+        try:
+            robots = tuple(int(k) for k in a.robots.split(","))
+        except ValueError:
+            parser.error(f"--robots must be a comma-separated list of robot indices, got {a.robots!r}")
+        if not robots or len(set(robots)) != len(robots) or min(robots) < 0:
+            parser.error(f"--robots must list distinct robot indices >= 0, got {a.robots!r}")
     return RigArgs(a.scenario, a.run_dir, a.mode, a.router_port, a.can_interface, a.can_port,
                    a.channel_prefix, a.robot, a.mavlink_port, a.ready_timeout, a.command_timeout,
-                   a.zenoh_credentials, a.restart, rt)
+                   a.zenoh_credentials, a.restart, rt, robots)
 
 
 class StopRequest:

@@ -9,6 +9,7 @@ wrong.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +33,22 @@ def write_truth_csv(path: Path, columns: list[str], truth: np.ndarray) -> None:
     os.replace(partial, path)
 
 
-def read_truth_csv(path: Path) -> tuple[list[str], np.ndarray]:
+def subset_truth_columns(robots: Sequence[int]) -> list[str]:
+    """The header of a truth of some robots only (a host's plant of a fleet spread over hosts): ``t``,
+    then each robot's nine columns of ``truth_columns``, in the order given.
+
+    >>> subset_truth_columns([3])[:3]
+    ['t', 'x3', 'y3']
+    """
+    whole = truth_columns(max(robots) + 1) if robots else ["t"]
+    return ["t", *(name for k in robots for name in whole[1 + 9 * k:10 + 9 * k])]
+
+
+def read_truth_csv(path: Path, robots: Sequence[int] | None = None) -> tuple[list[str], np.ndarray]:
     """Read ``truth.csv`` back: its columns and the (ticks, columns) table.
+
+    ``robots``: the file holds these robots' columns only (``subset_truth_columns``), as a host's
+    plant writes it; by default robots ``0 .. n-1``.
 
     A header-only file gives a (0, columns) table (a rig run stopped before
     its first tick); whether that is enough is the caller's decision.
@@ -59,8 +74,11 @@ def read_truth_csv(path: Path) -> tuple[list[str], np.ndarray]:
         raise RunDirectoryError(f"{path} line {last}: cut short (no end of line); the file is truncated")
     lines = text[:-1].split("\n")
     columns = lines[0].split(",")
-    robots = (len(columns) - 1) // 9
-    if robots < 1 or columns != truth_columns(robots):
+    if robots is not None:
+        if columns != subset_truth_columns(robots):
+            raise RunDirectoryError(f"{path} line 1: not the truth.csv header of robots {list(robots)} (t, then "
+                                    f"x, y, theta, w_r, w_l, i_r, i_l, u_r, u_l of each); got {lines[0][:60]!r}")
+    elif (len(columns) - 1) // 9 < 1 or columns != truth_columns((len(columns) - 1) // 9):
         raise RunDirectoryError(f"{path} line 1: not a truth.csv header (t, then x0, y0, theta0, w0_r, w0_l, "
                                 f"i0_r, i0_l, u0_r, u0_l per robot); got {lines[0][:60]!r}")
     for number, line in enumerate(lines[1:], 2):

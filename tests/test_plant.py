@@ -126,3 +126,43 @@ def test_current_noise_drawn_in_blocks_is_the_one_draw_per_measurement_sequence(
         x = currents.ravel()[: math.prod(shape)].reshape(shape)
         expected = np.round((x + 0.02 * reference.standard_normal(shape)) / 0.001) * 0.001
         assert np.array_equal(sensor.measure(x), expected), k
+
+
+def _plant_of(robots: tuple[int, ...] | None, tmp_path, run: str):  # noqa: ANN001, ANN202
+    import can
+
+    from plant.process import PlantRig
+    from runtime.rigargs import RigArgs
+
+    scenario = load_scenario().with_overrides(duration_s=0.4, seed=3)
+    (tmp_path / "scenario.toml").write_text(scenario.to_toml())
+    args = RigArgs(tmp_path / "scenario.toml", tmp_path, "lockstep", 1, "socketcand", 1, "vcan", robots=robots)
+    ids = list(range(scenario.robot_count)) if robots is None else list(robots)
+    buses = [can.Bus(interface="virtual", channel=f"plant-subset-{run}-{k}") for k in ids]
+    rig = PlantRig(args, buses=buses)
+    for k, driver in zip(ids, rig.drivers, strict=True):  # each robot's drivers apply a voltage of its own
+        driver.output = lambda now_ns, k=k: (6.0 * math.sin(1e-9 * now_ns * (k + 1)), 4.0 - k)  # type: ignore[method-assign]
+    for tick in range(scenario.ticks):
+        rig.send_feedback(tick)  # draws the current-sensor noise as the rig does
+        rig.integrate(tick)
+    rig.close()
+    return rig
+
+
+def test_a_plant_of_some_robots_gives_their_columns_of_the_whole_plant_bit_for_bit(tmp_path) -> None:  # noqa: ANN001
+    """A host's plant (``--robots``): its robots' truth columns are the single-host plant's, bit for bit,
+    whatever the other robots do (they belong to another host's plant)."""
+    (tmp_path / "all").mkdir()
+    (tmp_path / "some").mkdir()
+    whole = _plant_of(None, tmp_path / "all", "all")
+    some = _plant_of((1, 3), tmp_path / "some", "some")
+    assert some.columns == [0, *range(10, 19), *range(28, 37)]
+    assert np.array_equal(some.truth, whole.truth[:, some.columns])
+    assert some.truth[:, [16, 17]].any()  # our robots were driven (applied voltages recorded)
+    some.write(1.0, 1.0)
+    from hil.rundir import read_truth_csv
+    from plant.simulator import truth_columns
+
+    columns, truth = read_truth_csv(tmp_path / "some" / "truth.csv", robots=(1, 3))
+    assert columns == [truth_columns(5)[c] for c in some.columns] and columns[1] == "x1"
+    assert np.array_equal(truth, some.truth)
