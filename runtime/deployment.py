@@ -1,0 +1,276 @@
+"""A deployment: one fleet spread over several hosts (``formation-sil host --deployment FILE --name HOST``).
+
+A TOML file names the hosts, their addresses and which robots each runs::
+
+    scenario = "fleet.toml"   # optional: the scenario file (relative to this file); default: the embedded one
+    seed = 1                  # optional: override the scenario's seed
+    duration_s = 60.0         # optional: override its duration [s]
+    port = 7447               # optional: the TCP port every host's Zenoh router listens on for the others
+
+    [[hosts]]
+    name = "a"                # [A-Za-z0-9_-], 1..32 characters, unique
+    address = "192.168.1.10"  # an IPv4 or IPv6 address of the host, the one the other hosts reach
+    robots = [0, 1, 2]        # robot indices of the scenario, each on exactly one host
+    coordinator = true        # exactly one host: gathers every host's results into one run directory
+    # port = 7448             # optional: this host's router port, instead of the top-level one
+
+    [[hosts]]
+    name = "b"
+    address = "192.168.1.11"
+    robots = [3, 4]
+
+Parsing is pure (:func:`parse_deployment` on a text; :func:`load_deployment` reads the file);
+every error is one line naming the key (``hosts[1].robots``), its unit and its range, as the
+scenario's are. Whether the robots match a scenario (every robot on exactly one host) is
+checked by :meth:`Deployment.check_robots`, once the scenario is known.
+
+Exceptions: ``DeploymentError`` (a ``ValueError``).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+DEFAULT_PORT = 7447
+_NAME = re.compile(r"[A-Za-z0-9_-]{1,32}")
+_TOP_KEYS = ("scenario", "seed", "duration_s", "port", "hosts")
+_HOST_KEYS = ("name", "address", "robots", "coordinator", "port")
+_MAX_ROBOT = 255
+
+
+class DeploymentError(ValueError):
+    """A deployment file that cannot be used; the message is one line naming the key."""
+
+
+@dataclass(frozen=True)
+class HostSpec:
+    """One host of a deployment.
+
+    Attributes
+    ----------
+    name : str
+    address : str
+        Its IP address (as written, normalised), where the other hosts' routers connect.
+    robots : tuple[int, ...]
+        The robots it runs (plant, drivers, buses, firmware), in increasing order.
+    port : int
+        The TCP port its Zenoh router listens on at ``address``.
+    coordinator : bool
+    """
+
+    name: str
+    address: str
+    robots: tuple[int, ...]
+    port: int
+    coordinator: bool = False
+
+    @property
+    def endpoint(self) -> str:
+        """Its router's Zenoh locator, ``tcp/ADDRESS:PORT`` (IPv6 in brackets).
+
+        >>> HostSpec("a", "10.0.0.1", (0,), 7447).endpoint
+        'tcp/10.0.0.1:7447'
+        >>> HostSpec("b", "fd00::2", (1,), 7447).endpoint
+        'tcp/[fd00::2]:7447'
+        """
+        host = f"[{self.address}]" if ":" in self.address else self.address
+        return f"tcp/{host}:{self.port}"
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """A fleet over several hosts (see the module docstring).
+
+    Attributes
+    ----------
+    hosts : tuple[HostSpec, ...]
+        In the file's order (which decides who connects to whom: :meth:`connects_to`).
+    scenario : Path | None
+        The scenario file (resolved against the deployment file's directory), None: the embedded default.
+    seed : int | None
+    duration_s : float | None
+    """
+
+    hosts: tuple[HostSpec, ...]
+    scenario: Path | None = None
+    seed: int | None = None
+    duration_s: float | None = None
+
+    def host(self, name: str) -> HostSpec:
+        """The host called ``name``.
+
+        Raises
+        ------
+        DeploymentError
+            If there is none (the message lists the names).
+        """
+        for h in self.hosts:
+            if h.name == name:
+                return h
+        raise DeploymentError(f"--name {name!r}: no such host in the deployment "
+                              f"(hosts: {', '.join(h.name for h in self.hosts)})")
+
+    @property
+    def coordinator(self) -> HostSpec:
+        return next(h for h in self.hosts if h.coordinator)
+
+    def connects_to(self, name: str) -> tuple[HostSpec, ...]:
+        """The hosts whose routers ``name``'s router connects to: those listed before it (one link per
+        pair of hosts; zenoh retries a connection until the other router listens)."""
+        index = [h.name for h in self.hosts].index(self.host(name).name)
+        return self.hosts[:index]
+
+    def host_of(self, robot: int) -> HostSpec:
+        """The host that runs ``robot``.
+
+        Raises
+        ------
+        DeploymentError
+            If no host runs it.
+        """
+        for h in self.hosts:
+            if robot in h.robots:
+                return h
+        raise DeploymentError(f"robot {robot} is on no host of the deployment")
+
+    def check_robots(self, robot_count: int) -> None:
+        """Every robot ``0 .. robot_count - 1`` of the scenario on exactly one host, and no other.
+
+        Raises
+        ------
+        DeploymentError
+            Naming the host key and the robot.
+        """
+        for i, h in enumerate(self.hosts):
+            extra = [k for k in h.robots if k >= robot_count]
+            if extra:
+                raise DeploymentError(f"deployment key 'hosts[{i}].robots' names robot {extra[0]}, but the "
+                                      f"scenario has robots 0..{robot_count - 1}")
+        placed = {k for h in self.hosts for k in h.robots}
+        missing = [k for k in range(robot_count) if k not in placed]
+        if missing:
+            raise DeploymentError(f"deployment key 'hosts': robot {missing[0]} of the scenario is on no host "
+                                  f"(robots 0..{robot_count - 1}, each on exactly one host)")
+
+
+def _port(value: object, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 65535:
+        raise DeploymentError(f"deployment key '{where}' must be a TCP port, an integer in [1, 65535]; "
+                              f"got {value!r}")
+    return value
+
+
+def _unknown(table: dict[str, object], known: tuple[str, ...], where: str) -> None:
+    for key in table:
+        if key not in known:
+            raise DeploymentError(f"unknown deployment key '{where}{key}' (known: {', '.join(known)})")
+
+
+def _host(raw: object, i: int, default_port: int) -> HostSpec:
+    where = f"hosts[{i}]"
+    if not isinstance(raw, dict):
+        raise DeploymentError(f"deployment key '{where}' must be a table ([[hosts]])")
+    _unknown(raw, _HOST_KEYS, f"{where}.")
+    for key in ("name", "address", "robots"):
+        if key not in raw:
+            raise DeploymentError(f"missing deployment key '{where}.{key}'")
+    name = raw["name"]
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise DeploymentError(f"deployment key '{where}.name' must be 1..32 characters of A-Z, a-z, 0-9, '_' "
+                              f"or '-'; got {name!r}")
+    address = raw["address"]
+    try:
+        if not isinstance(address, str):
+            raise ValueError
+        parsed = ipaddress.ip_address(address)
+    except ValueError:
+        raise DeploymentError(f"deployment key '{where}.address' must be an IPv4 or IPv6 address (no host "
+                              f"names: nothing is resolved); got {address!r}") from None
+    if parsed.is_multicast or parsed.is_unspecified:
+        raise DeploymentError(f"deployment key '{where}.address' must be one host's own address, not "
+                              f"{'a multicast' if parsed.is_multicast else 'the unspecified'} address {address}")
+    robots = raw["robots"]
+    if (not isinstance(robots, list) or not robots
+            or not all(isinstance(k, int) and not isinstance(k, bool) and 0 <= k <= _MAX_ROBOT for k in robots)):
+        raise DeploymentError(f"deployment key '{where}.robots' must be a non-empty list of robot indices in "
+                              f"[0, {_MAX_ROBOT}]; got {robots!r}")
+    if len(set(robots)) != len(robots):
+        raise DeploymentError(f"deployment key '{where}.robots' lists a robot twice: {robots!r}")
+    coordinator = raw.get("coordinator", False)
+    if not isinstance(coordinator, bool):
+        raise DeploymentError(f"deployment key '{where}.coordinator' must be true or false; got {coordinator!r}")
+    port = _port(raw["port"], f"{where}.port") if "port" in raw else default_port
+    return HostSpec(name, str(parsed), tuple(sorted(robots)), port, coordinator)
+
+
+def parse_deployment(text: str, source: str = "deployment", base: Path | None = None) -> Deployment:
+    """Parse a deployment's TOML text (``source`` names it in messages; ``base``: the directory a
+    relative ``scenario`` path is resolved against, by default the working directory).
+
+    Raises
+    ------
+    DeploymentError
+        One line naming the key (or the TOML error's line), for anything that is not a valid deployment.
+    """
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise DeploymentError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise DeploymentError(f"{source}: not valid TOML: nested too deeply") from None
+    _unknown(raw, _TOP_KEYS, "")
+    default_port = _port(raw["port"], "port") if "port" in raw else DEFAULT_PORT
+    hosts_raw = raw.get("hosts")
+    if not isinstance(hosts_raw, list) or not hosts_raw:
+        raise DeploymentError("deployment key 'hosts' must be a non-empty list of [[hosts]] tables")
+    hosts = tuple(_host(h, i, default_port) for i, h in enumerate(hosts_raw))
+    for i, h in enumerate(hosts):
+        for j in range(i):
+            other = hosts[j]
+            if other.name == h.name:
+                raise DeploymentError(f"deployment key 'hosts[{i}].name': {h.name!r} is also hosts[{j}]'s name")
+            if (other.address, other.port) == (h.address, h.port):
+                raise DeploymentError(f"deployment key 'hosts[{i}].address': {h.endpoint} is also hosts[{j}]'s "
+                                      "router (give each host its own address or port)")
+            shared = sorted(set(other.robots) & set(h.robots))
+            if shared:
+                raise DeploymentError(f"deployment key 'hosts[{i}].robots': robot {shared[0]} is also on "
+                                      f"hosts[{j}] ({other.name!r}); each robot runs on exactly one host")
+    coordinators = [i for i, h in enumerate(hosts) if h.coordinator]
+    if len(coordinators) != 1:
+        raise DeploymentError("deployment key 'hosts[*].coordinator' must be true on exactly one host; "
+                              + (f"it is on hosts {coordinators}" if coordinators else "it is on none"))
+    scenario = raw.get("scenario")
+    if scenario is not None and (not isinstance(scenario, str) or not scenario):
+        raise DeploymentError(f"deployment key 'scenario' must be a file name; got {scenario!r}")
+    seed = raw.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63):
+        raise DeploymentError(f"deployment key 'seed' must be an integer in [0, 2^63); got {seed!r}")
+    duration = raw.get("duration_s")
+    if duration is not None and (isinstance(duration, bool) or not isinstance(duration, int | float)
+                                 or not 0.1 <= duration <= 3600):
+        raise DeploymentError(f"deployment key 'duration_s' must be in [0.1, 3600] s; got {duration!r}")
+    path = None if scenario is None else (base or Path()) / scenario
+    return Deployment(hosts, path, seed, None if duration is None else float(duration))
+
+
+def load_deployment(path: str | Path) -> Deployment:
+    """Read and parse a deployment file (its ``scenario`` relative to the file's directory).
+
+    Raises
+    ------
+    DeploymentError
+        If the file cannot be read, or as :func:`parse_deployment`.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise DeploymentError(f"cannot read deployment file {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise DeploymentError(f"cannot read deployment file {path}: not UTF-8 text") from None
+    return parse_deployment(text, str(path), path.parent)
