@@ -11,6 +11,7 @@
     formation-sil replay DIR --can K  # a run's candump logs played back onto CAN buses
     formation-sil firmware --robot K --can socketcan:can0 --zenoh tcp/HOST:PORT   # one robot's firmware alone
     formation-sil plant --can socketcan:vcan [--robots LIST] [--router tcp/127.0.0.1:PORT]  # the plant alone
+    formation-sil host --deployment FILE --name HOST   # one host of a fleet spread over several
 
 Exit status: 0 on success; 1 when ``--require-pass`` is given and an
 objective failed (or could not be evaluated: the run was too short); 2 on
@@ -142,6 +143,24 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 1 if args.require_pass and not summary["all_pass"] else 0
 
 
+def _cmd_host(args: argparse.Namespace) -> int:
+    from hil.host import fleet_scenario, main_host
+    from hil.launcher import RigSetupError, use_kernel_can
+    from runtime.deployment import DeploymentError, load_deployment
+
+    try:
+        deployment = load_deployment(args.deployment)
+        spec = deployment.host(args.name)
+        scenario = fleet_scenario(deployment)
+        use_kernel_can(args.can, scenario.robot_count, spec.robots)
+    except (DeploymentError, RigSetupError) as exc:
+        raise UsageError(str(exc)) from None
+    out = Path(args.out) if args.out else Path("runs") / (
+        f"{scenario.name}-fleet-{spec.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    _prepare_out(out, args.force)
+    return main_host(deployment, spec.name, out, progress=not args.quiet, can=args.can, no_plots=args.no_plots)
+
+
 def _seeded(scenario: Scenario, start: int, count: int, kinds: list[ControllerKind]) -> list[Scenario]:
     return [scenario.with_overrides(seed=start + k, controller=kind) for kind in kinds for k in range(count)]
 
@@ -266,6 +285,22 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress line")
     run.add_argument("--require-pass", action="store_true", help="exit 1 if an objective fails")
     run.set_defaults(func=_cmd_run)
+
+    host = sub.add_parser("host", help="one host of a fleet spread over several (lockstep): its Zenoh router, "
+                          "its robots' plant and firmware; the coordinator writes the fleet's run directory")
+    host.add_argument("--deployment", required=True, metavar="FILE",
+                      help="the deployment: hosts, their addresses and robots (see README, \"A fleet on several "
+                           "hosts\")")
+    host.add_argument("--name", required=True, metavar="HOST", help="which host of the deployment this is")
+    host.add_argument("--can", choices=["auto", "medium", "socketcan"], default="auto",
+                      help="this host's CAN buses: kernel vcanK of its robots if present (auto), the medium, or "
+                           "socketcan")
+    host.add_argument("--out", metavar="DIR", help="run directory (default runs/<name>-fleet-<host>-<time>); the "
+                      "coordinator's is the fleet's, with each host's part in hosts/<host>/")
+    host.add_argument("--force", action="store_true", help="write into a non-empty --out")
+    host.add_argument("--no-plots", action="store_true", help="skip the PNG plots (coordinator)")
+    host.add_argument("--quiet", action="store_true", help="no progress line")
+    host.set_defaults(func=_cmd_host)
 
     for name, func, help_text in (
         ("compare", _cmd_compare, "the paper's law and both baselines on the same seeds, as a table"),

@@ -36,7 +36,8 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -75,11 +76,12 @@ class RigSetupError(RigError):
     """The rig cannot start as asked (bad input, nothing was started or written)."""
 
 
-def use_kernel_can(can: str, robot_count: int) -> bool:
+def use_kernel_can(can: str, robot_count: int, robots: Sequence[int] | None = None) -> bool:
     """Whether the buses are the kernel's ``vcanN`` (True) or the userspace medium.
 
     ``can``: ``auto`` (the kernel's when every ``vcan0..vcanN-1`` exists),
-    ``medium`` or ``socketcan``.
+    ``medium`` or ``socketcan``. ``robots``: only these robots' buses (a host of a fleet), by
+    default ``0 .. robot_count - 1``.
 
     Raises
     ------
@@ -90,9 +92,11 @@ def use_kernel_can(can: str, robot_count: int) -> bool:
         raise RigSetupError(f"--can must be auto, medium or socketcan, got {can!r}")
     if can == "medium":
         return False
-    present = all(vcan_available(f"vcan{k}") for k in range(robot_count))
+    ids = list(range(robot_count)) if robots is None else list(robots)
+    present = all(vcan_available(f"vcan{k}") for k in ids)
     if can == "socketcan" and not present:
-        raise RigSetupError(f"--can socketcan needs vcan0..vcan{robot_count - 1} in the kernel "
+        names = f"vcan0..vcan{robot_count - 1}" if robots is None else ", ".join(f"vcan{k}" for k in ids)
+        raise RigSetupError(f"--can socketcan needs {names} in the kernel "
                             "(see the README for how to create them; --can medium works without)")
     return present
 
@@ -232,7 +236,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             kill_robot_at: tuple[int, float] | None = None,
             on_started: Callable[[RigPorts], None] | None = None,
             ready_timeout_s: float = READY_TIMEOUT_S, command_timeout_s: float = COMMAND_TIMEOUT_S,
-            zenoh_security: bool = True, rt_policy: str = "none") -> RigOutcome:
+            zenoh_security: bool = True, rt_policy: str = "none", robots: Sequence[int] | None = None,
+            router: ZenohRouter | None = None) -> RigOutcome:
     """Run ``scenario`` as separate processes in ``mode`` (lockstep or realtime).
 
     ``can``: ``auto`` (kernel vcan if every ``vcanN`` exists, else the
@@ -252,11 +257,21 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     the plant and every firmware under SCHED_FIFO, memory locked, pinned where it helps) or
     ``fifo-rig`` (the medium and the plant only); refused
     before anything starts where it is not permitted (``RigSetupError``).
+
+    A host of a fleet spread over several hosts (``hil.host``): ``robots``, the robots it runs (the plant
+    of those robots' drivers and buses, their firmware; by default all), and ``router``, the host's
+    Zenoh router, opened by the caller (linked to the other hosts' routers) and left open; the
+    run's own security is then off (``zenoh_security`` must be False: the caller's router has none).
     """
     n = scenario.robot_count
-    use_kernel = use_kernel_can(can, n)  # before anything is written
-    if kill_robot_at is not None and not (0 <= kill_robot_at[0] < n and kill_robot_at[1] >= 0.0):
-        raise RigSetupError(f"kill_robot_at needs a robot in 0..{n - 1} and a time >= 0 s, got {kill_robot_at}")
+    local = list(range(n)) if robots is None else sorted(robots)
+    if not local or not all(0 <= k < n for k in local) or len(set(local)) != len(local):
+        raise RigSetupError(f"robots {robots}: distinct robots of the scenario's 0..{n - 1} expected")
+    if router is not None and zenoh_security:
+        raise RigSetupError("a router of the caller's has no run credentials: zenoh_security=False with router")
+    use_kernel = use_kernel_can(can, n, local)  # before anything is written
+    if kill_robot_at is not None and not (kill_robot_at[0] in local and kill_robot_at[1] >= 0.0):
+        raise RigSetupError(f"kill_robot_at needs a robot of {local} and a time >= 0 s, got {kill_robot_at}")
     check_rig_faults(scenario, mode)
     plan = check_rt_policy(rt_policy)
     crashes = CrashSchedule(scenario)
@@ -285,7 +300,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
         if use_kernel:
             from hil.canlog import KernelBusRecorder
 
-            recorder = KernelBusRecorder([f"vcan{k}" for k in range(n)], out / "can")
+            recorder = KernelBusRecorder([f"vcan{k}" for k in local], out / "can")
             can_port = None
         else:
             medium, can_port = _start_medium(out, logs, lifeline, plan["medium"] if plan else None)
@@ -294,9 +309,9 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             # One router between every vehicle and the ground stations (rig.md, MAVLink routing).
             mavlink_router = MavlinkRouter(ground_port=scenario.mavlink.ground_port,
                                            tlog_dir=out / "mavlink").start()
-        with ZenohRouter(security=security) as router:
+        with nullcontext(router) if router is not None else ZenohRouter(security=security) as hub:
             try:
-                args = RigArgs(scenario=out / "scenario.toml", run_dir=out, mode=mode, router_port=router.port,
+                args = RigArgs(scenario=out / "scenario.toml", run_dir=out, mode=mode, router_port=hub.port,
                                can_interface="socketcan" if use_kernel else "socketcand", can_port=can_port,
                                channel_prefix="vcan",
                                mavlink_port=mavlink_router.vehicle_port if mavlink_router else None,
@@ -307,16 +322,17 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                     return RigArgs(**{**args.__dict__, **changes, "zenoh_credentials": own}).to_argv()
 
                 fw_rt, plant_rt = (plan["firmware"], plan["plant"]) if plan else (None, None)
-                firmware = [_spawn(f"robot{k}", ["-m", "firmware_py.process",
-                                                 *argv_of(robot_principal(k), robot=k, rt=fw_rt)],
-                                   logs, lifeline) for k in range(n)]
-                children.extend(firmware)
-                plant = _spawn("plant", ["-m", "plant.process", *argv_of(PLANT_PRINCIPAL, rt=plant_rt)], logs,
-                               lifeline, stdout_pipe=True)
+                firmware = {k: _spawn(f"robot{k}", ["-m", "firmware_py.process",
+                                                    *argv_of(robot_principal(k), robot=k, rt=fw_rt)],
+                                      logs, lifeline) for k in local}
+                children.extend(firmware.values())
+                subset = None if robots is None else tuple(local)
+                plant = _spawn("plant", ["-m", "plant.process", *argv_of(PLANT_PRINCIPAL, rt=plant_rt, robots=subset)],
+                               logs, lifeline, stdout_pipe=True)
                 children.append(plant)
                 outcome.children = {c.name: c.pid for c in children}
                 if on_started is not None:
-                    on_started(RigPorts(can_port, router.port,
+                    on_started(RigPorts(can_port, hub.port,
                                         mavlink_router.vehicle_port if mavlink_router else None,
                                         credential_files.by_principal if credential_files else None))
                 lines: queue.Queue[str] = queue.Queue()
@@ -383,7 +399,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
         (out / "timing" / "scheduling.json").write_text(json.dumps(outcome.scheduling, indent=2) + "\n")
     truth_path = out / "truth.csv"
     if truth_path.exists():
-        columns, truth = read_truth_csv(truth_path)
+        columns, truth = read_truth_csv(truth_path, robots=None if robots is None else local)
         timing = collect_timing(out, scenario)
         timing["total_wall_s"] = total_wall  # with start-up and shutdown of every process
         if crashes.crashes:
@@ -399,7 +415,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     return outcome
 
 
-def _supervise(scenario: Scenario, plant: _Child, firmware: list[_Child], others: list[_Child],
+def _supervise(scenario: Scenario, plant: _Child, firmware: dict[int, _Child], others: list[_Child],
                lines: queue.Queue[str], show: bool, kill_robot_at: tuple[int, float] | None,
                crashes: CrashSchedule | None = None, restart: Callable[[int], _Child] | None = None,
                on_running: Callable[[], None] | None = None) -> str | None:
@@ -442,7 +458,7 @@ def _supervise(scenario: Scenario, plant: _Child, firmware: list[_Child], others
             victim.popen.send_signal(signal.SIGKILL)
             kill_robot_at = None
         if failure is None:
-            for k, child in enumerate(firmware):
+            for k, child in list(firmware.items()):
                 crash = crashes.of(k) if crashes is not None else None
                 if crash is None or k in crashed or child.popen.poll() != CRASH_EXIT_CODE:
                     continue
@@ -451,7 +467,7 @@ def _supervise(scenario: Scenario, plant: _Child, firmware: list[_Child], others
                     firmware[k] = restart(k)
                 else:
                     stays_down.add(child.name)
-            for child in [*firmware, *others]:
+            for child in [*firmware.values(), *others]:
                 if child.name in stays_down:
                     continue
                 status = child.popen.poll()

@@ -74,7 +74,7 @@ import os
 import secrets
 import socket
 import stat
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType, TracebackType
@@ -472,19 +472,26 @@ def _config(settings: Mapping[str, Any]) -> zenoh.Config:
     return config
 
 
-def router_config(port: int, *, security: RouterSecurity | None = None, tls: TlsFiles | None = None) -> zenoh.Config:
+def router_config(port: int, *, security: RouterSecurity | None = None, tls: TlsFiles | None = None,
+                  listen_also: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
     """Configuration of the rig's routing session: listens on ``tcp/127.0.0.1:{port}`` only.
 
     With ``security``: it authenticates every session against the
     dictionary and enforces the access control. With ``tls``: it listens
     on ``tls/127.0.0.1:{port}`` instead, with that certificate.
 
+    A host of a fleet spread over several (``hil.host``): ``listen_also``, further endpoints it listens
+    on (``tcp/ADDRESS:PORT`` of the host's own address, for the other hosts' routers), and
+    ``connect``, the other routers' endpoints it connects to (zenoh retries until they listen).
+    Multicast scouting and gossip stay off: it talks to exactly these endpoints.
+
     Raises
     ------
     ValueError
         If ``port`` is not an int in [1, 65535], or ``tls`` lacks the router's certificate or key.
     """
-    settings = _confined_settings("router", [loopback_endpoint(port, "tls" if tls else "tcp")], [])
+    settings = _confined_settings("router", [loopback_endpoint(port, "tls" if tls else "tcp"), *listen_also],
+                                  list(connect))
     # with no scouting and nothing to connect to, open()'s default 500 ms wait for peers is dead time
     settings["scouting/delay"] = 0
     if security is not None:
@@ -587,6 +594,8 @@ class ZenohRouter:
         and publish anything (tools and tests of the link alone).
     tls : TlsFiles, optional
         Listen on ``tls/127.0.0.1:PORT`` with that certificate.
+    listen_also, connect : sequence of str
+        A host of a fleet over several hosts: see :func:`router_config`.
 
     Attributes
     ----------
@@ -605,7 +614,7 @@ class ZenohRouter:
     """
 
     def __init__(self, port: int | None = None, *, attempts: int = 5, security: RouterSecurity | None = None,
-                 tls: TlsFiles | None = None) -> None:
+                 tls: TlsFiles | None = None, listen_also: Sequence[str] = (), connect: Sequence[str] = ()) -> None:
         if port is not None:
             loopback_endpoint(port)  # validates
         if isinstance(attempts, bool) or not isinstance(attempts, int) or attempts < 1:
@@ -614,6 +623,8 @@ class ZenohRouter:
         self._attempts = 1 if port is not None else attempts
         self._security = security
         self._tls = tls
+        self._listen_also = tuple(listen_also)
+        self._connect = tuple(connect)
         self._session: zenoh.Session | None = None
         self._port: int | None = None
 
@@ -641,7 +652,8 @@ class ZenohRouter:
         for _ in range(self._attempts):
             port = self._requested_port if self._requested_port is not None else free_loopback_port()
             try:
-                config = router_config(port, security=self._security, tls=self._tls)
+                config = router_config(port, security=self._security, tls=self._tls,
+                                       listen_also=self._listen_also, connect=self._connect)
             except zenoh.ZError as exc:  # zenoh checks every key and value as it is set
                 raise ZenohSetupError(f"zenoh refused the router's configuration: {exc}") from exc
             try:
@@ -651,7 +663,8 @@ class ZenohRouter:
                 continue
             self._port = port
             return self
-        raise ZenohSetupError("could not open the Zenoh router on loopback: " + "; ".join(errors))
+        where = "loopback" + "".join(f" and {e}" for e in self._listen_also)
+        raise ZenohSetupError(f"could not open the Zenoh router on {where}: " + "; ".join(errors))
 
     def close(self) -> None:
         """Close the routing session (idempotent); clients lose their router."""

@@ -1,0 +1,458 @@
+"""One host of a fleet spread over several: ``formation-sil host --deployment FILE --name HOST``.
+
+Each host runs an agent (this module) that
+
+1. opens the host's Zenoh router: on ``tcp/127.0.0.1:PORT`` (a free port) for its own processes, on
+   ``tcp/ADDRESS:PORT`` of the deployment for the other hosts' routers, connected to the routers of
+   the hosts listed before it in the deployment (one link per pair; zenoh retries until the other
+   listens); multicast scouting and gossip off, so it talks to exactly those endpoints;
+2. declares its presence (``protocols.fleet``: a liveliness token carrying the resolved scenario's
+   digest) and waits for every host's, refusing to start if one runs another scenario;
+3. runs the rig for its robots only (``hil.launcher.run_rig`` with ``robots`` and this router): the CAN
+   medium (or kernel vcan where present), the plant of those robots' drivers and buses
+   (``plant.process --robots``), their firmware, their MAVLink vehicles behind this host's MAVLink
+   router. The fleet's start barrier is the rig's own: each firmware announces ready only once it
+   sees every robot's presence, the host's plant sends SYNC(0) only once every robot of the fleet is
+   ready, and from then on lockstep needs nothing more across hosts: a firmware waits, at each tick,
+   for the neighbour states it needs, wherever they come from;
+4. ends: the coordinator (``coordinator = true`` in the deployment) asks every other host for its
+   result and its run directory over Zenoh (``protocols.fleet``'s queryables: the one port of the
+   router is all that crosses the network) and writes one run directory: ``truth.csv`` merged by tick
+   (the same columns, bit for bit, as a single-host run of the same scenario), every bus's candump log
+   and every robot's timing and trace, the summary and report, and each host's own directory under
+   ``hosts/NAME/``; every other host serves its files until the coordinator has left.
+
+Zenoh security across hosts: none in this first step (see the README, "A fleet on several hosts"):
+the routers take any session, on loopback and on the host's address. Between real machines, use
+TLS between the routers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import queue
+import shutil
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from hil.inprocess import RunRecord
+from hil.launcher import RigError, RigOutcome, collect_timing, run_rig
+from plant.simulator import truth_columns
+from protocols.fleet import (
+    file_path_of,
+    host_file_key,
+    host_files_key,
+    host_present_key,
+    host_present_key_all,
+    host_result_key,
+    parse_host_present_key,
+)
+from runtime.deployment import Deployment, DeploymentError, HostSpec
+from runtime.scenario import Scenario, load_scenario
+from runtime.truth_csv import RunDirectoryError, read_truth_csv, write_truth_csv
+from runtime.zenoh_setup import ZenohRouter
+
+HOSTS_TIMEOUT_S = 60.0  # wall: every host's agent up and linked
+COLLECT_TIMEOUT_S = 120.0  # wall: every other host's result, after ours
+FILE_QUERY_TIMEOUT_S = 60.0
+_SERVED = ("truth.csv", "scenario.toml", "can", "timing", "trace", "logs", "mavlink")
+# per-robot entries of timing/plant.json, in the order of its "robots"
+_PLANT_PER_ROBOT = ("missing_commands", "watchdog_trips", "over_current_trips", "rejected_commands",
+                    "sync_to_command_us")
+
+
+class FleetError(RuntimeError):
+    """The fleet could not start or finish across its hosts; the message names the host."""
+
+
+def fleet_scenario(deployment: Deployment) -> Scenario:
+    """The scenario of a deployment: its file (or the embedded default) with its ``seed`` and
+    ``duration_s``, checked against the hosts' robots.
+
+    Raises
+    ------
+    runtime.scenario.ScenarioError, DeploymentError
+    """
+    scenario = load_scenario(deployment.scenario)
+    changes: dict[str, object] = {}
+    if deployment.seed is not None:
+        changes["seed"] = deployment.seed
+    if deployment.duration_s is not None:
+        changes["duration_s"] = deployment.duration_s
+    scenario = scenario.with_overrides(**changes) if changes else scenario
+    deployment.check_robots(scenario.robot_count)
+    return scenario
+
+
+def scenario_digest(scenario: Scenario) -> str:
+    """The first 16 hex digits of the SHA-256 of the resolved scenario (what every host must agree on)."""
+    return hashlib.sha256(scenario.to_toml().encode()).hexdigest()[:16]
+
+
+def merge_truth(parts: Sequence[tuple[Sequence[int], np.ndarray]], robot_count: int) -> tuple[list[str], np.ndarray]:
+    """One fleet's truth from its hosts': each part is ``(robots, table)``, the table's columns ``t`` then
+    those robots' nine (``runtime.truth_csv.subset_truth_columns``). Rows are ticks: the merged table
+    has the ticks every host reached; the hosts' time columns must agree there, bit for bit.
+
+    Raises
+    ------
+    FleetError
+        If a robot is in no part or in two, or the time columns disagree.
+
+    >>> a = np.array([[0.0, *range(9)], [0.002, *range(9)]])
+    >>> b = np.array([[0.0, *range(9, 18)]])
+    >>> cols, t = merge_truth([((1,), a), ((0,), b)], 2)
+    >>> cols[:3], t.shape, t[0, 1], t[0, 10]
+    (['t', 'x0', 'y0'], (1, 19), 9.0, 0.0)
+    """
+    placed = [k for robots, _ in parts for k in robots]
+    if sorted(placed) != list(range(robot_count)):
+        raise FleetError(f"the hosts' truths hold robots {sorted(placed)}, not 0..{robot_count - 1} once each")
+    ticks = min(len(table) for _, table in parts)
+    merged = np.empty((ticks, 1 + 9 * robot_count))
+    merged[:, 0] = parts[0][1][:ticks, 0]
+    for robots, table in parts:
+        if not np.array_equal(table[:ticks, 0], merged[:, 0]):
+            raise FleetError(f"the time column of robots {list(robots)}'s truth differs from the others'")
+        for i, k in enumerate(robots):
+            merged[:, 1 + 9 * k:10 + 9 * k] = table[:ticks, 1 + 9 * i:10 + 9 * i]
+    return truth_columns(robot_count), merged
+
+
+def merge_plant_timing(per_host: dict[str, dict[str, Any]], robot_count: int) -> dict[str, Any]:
+    """The fleet's ``timing/plant.json`` from each host's: per-robot lists by robot index, the ticks
+    all reached, the longest wall time, the CPU summed; each host's own under ``hosts``."""
+    merged: dict[str, Any] = {key: [None] * robot_count for key in _PLANT_PER_ROBOT}
+    for plant in per_host.values():
+        for i, k in enumerate(plant.get("robots", [])):
+            for key in _PLANT_PER_ROBOT:
+                if key in plant:
+                    merged[key][k] = plant[key][i]
+    merged["robots"] = list(range(robot_count))
+    merged["ticks"] = min(int(p["ticks"]) for p in per_host.values())
+    merged["wall_s"] = max(float(p["wall_s"]) for p in per_host.values())
+    merged["cpu_s"] = sum(float(p["cpu_s"]) for p in per_host.values())
+    merged["late_ticks"] = sum(int(p.get("late_ticks", 0)) for p in per_host.values())
+    merged["mode"] = next(iter(per_host.values())).get("mode")
+    merged["hosts"] = per_host
+    return merged
+
+
+class HostPresence:
+    """Which hosts' agents hold their presence token, with the scenario digest each runs.
+
+    A liveliness subscriber with history, its samples handed off to a queue (no Zenoh call in the
+    callback); :meth:`poll` takes them in."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._events: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
+        self.digests: dict[str, str] = {}
+        self.left: list[str] = []  # hosts whose token went away, in order
+        self._subscriber = session.liveliness().declare_subscriber(
+            host_present_key_all(), (self._events.put, self._events), history=True)
+
+    def poll(self) -> None:
+        while True:
+            try:
+                sample = self._events.get_nowait()
+            except queue.Empty:
+                return
+            parsed = parse_host_present_key(str(sample.key_expr))
+            if parsed is None:
+                continue
+            name, digest = parsed
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.digests[name] = digest
+            elif self.digests.pop(name, None) is not None:
+                self.left.append(name)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+@dataclass
+class HostOutcome:
+    """How a host's part of the run ended."""
+
+    rig: RigOutcome | None
+    failure: str | None = None
+    lost_hosts: list[str] = field(default_factory=list)  # hosts that left while the run was on
+    run_dir: Path | None = None
+
+
+def _wait_for_hosts(presence: HostPresence, deployment: Deployment, digest: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    names = [h.name for h in deployment.hosts]
+    while True:
+        presence.poll()
+        for name, theirs in presence.digests.items():
+            if name in names and theirs != digest:
+                host = deployment.host(name)
+                raise FleetError(f"host {name} ({host.endpoint}) runs another scenario (digest {theirs}, ours "
+                                 f"{digest}): give every host the same scenario file and deployment")
+        missing = [n for n in names if n not in presence.digests]
+        if not missing:
+            return
+        if time.monotonic() > deadline:
+            raise FleetError("hosts not reached within {:g} s: {} (is each agent started, and can this host "
+                             "reach its address?)".format(timeout_s, ", ".join(
+                                 f"{n} ({deployment.host(n).endpoint})" for n in missing)))
+        time.sleep(0.05)
+
+
+def _watch_hosts(presence: HostPresence, stop: threading.Event, deployment: Deployment) -> None:
+    """Thread, while the rig runs: say when a host leaves (its agent or the link to it is gone)."""
+    seen = 0
+    while not stop.wait(0.2):
+        presence.poll()
+        for name in presence.left[seen:]:
+            host = deployment.host(name)
+            print(f"formation-sil host: host {name} ({host.endpoint}, robots "
+                  f"{', '.join(map(str, host.robots))}) left: its agent or the link to it is gone; its robots "
+                  "are given up by ours", file=sys.stderr, flush=True)
+        seen = len(presence.left)
+
+
+def _files_of(run_dir: Path) -> list[Path]:
+    files: list[Path] = []
+    for name in _SERVED:
+        path = run_dir / name
+        if path.is_file():
+            files.append(path)
+        elif path.is_dir():
+            files.extend(p for p in sorted(path.rglob("*")) if p.is_file() and not p.name.startswith("."))
+    return files
+
+
+def _serve(session: zenoh.Session, spec: HostSpec, run_dir: Path, result: dict[str, Any],
+           until: Any, timeout_s: float) -> bool:
+    """Answer the coordinator's queries for our result and files until ``until()`` is true (the coordinator
+    left) or ``timeout_s``; True if it was ``until``."""
+    results = session.declare_queryable(host_result_key(spec.name))
+    files = session.declare_queryable(host_files_key(spec.name))
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if until():
+                return True
+            served = False
+            while (query := results.try_recv()) is not None:
+                query.reply(host_result_key(spec.name), json.dumps(result).encode())
+                query.drop()
+                served = True
+            while (query := files.try_recv()) is not None:
+                for path in _files_of(run_dir):
+                    rel = path.relative_to(run_dir).as_posix()
+                    query.reply(host_file_key(spec.name, rel), path.read_bytes())
+                query.drop()
+                served = True
+            if not served:
+                time.sleep(0.05)
+        return False
+    finally:
+        results.undeclare()
+        files.undeclare()
+
+
+def _ask(session: zenoh.Session, key: str, timeout_s: float) -> list[zenoh.Sample]:
+    samples = []
+    for reply in session.get(key, timeout=timeout_s):
+        if reply.ok is not None:
+            samples.append(reply.ok)
+    return samples
+
+
+def _collect(session: zenoh.Session, presence: HostPresence, deployment: Deployment, spec: HostSpec,
+             out: Path, timeout_s: float) -> dict[str, dict[str, Any]]:
+    """The coordinator: every other host's result, then its files into ``out/hosts/NAME/``."""
+    results: dict[str, dict[str, Any]] = {}
+    others = [h for h in deployment.hosts if h.name != spec.name]
+    deadline = time.monotonic() + timeout_s
+    while len(results) < len(others):
+        presence.poll()
+        for host in others:
+            if host.name in results:
+                continue
+            if host.name not in presence.digests:
+                raise FleetError(f"host {host.name} ({host.endpoint}) left before its results were collected")
+            replies = _ask(session, host_result_key(host.name), 2.0)
+            if replies:
+                results[host.name] = json.loads(replies[0].payload.to_bytes())
+        if time.monotonic() > deadline:
+            waiting = [h.name for h in others if h.name not in results]
+            raise FleetError(f"no result from host(s) {', '.join(waiting)} within {timeout_s:g} s of ours")
+        if len(results) < len(others):
+            time.sleep(0.1)
+    for host in others:
+        into = out / "hosts" / host.name
+        into.mkdir(parents=True, exist_ok=True)
+        count = 0
+        for sample in _ask(session, host_files_key(host.name), FILE_QUERY_TIMEOUT_S):
+            rel = file_path_of(host.name, str(sample.key_expr))
+            if rel is None:
+                continue
+            (into / rel).parent.mkdir(parents=True, exist_ok=True)
+            (into / rel).write_bytes(sample.payload.to_bytes())
+            count += 1
+        if not (into / "truth.csv").exists():
+            raise FleetError(f"host {host.name} ({host.endpoint}) sent {count} files but no truth.csv")
+    return results
+
+
+def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path) -> RunRecord:
+    """From ``out/hosts/NAME/`` (each host's run directory), the fleet's: ``truth.csv`` merged by tick,
+    ``can/`` (every bus's log; the buses' statistics merged), ``timing/`` (every robot's, the plant's
+    merged, ``hosts/NAME/plant.json``), ``trace/``, ``mavlink/NAME/``. Returns the run's record.
+
+    Raises
+    ------
+    FleetError, runtime.truth_csv.RunDirectoryError
+    """
+    parts = []
+    plants: dict[str, dict[str, Any]] = {}
+    bus_stats: dict[str, Any] = {}
+    for host in deployment.hosts:
+        src = out / "hosts" / host.name
+        _, table = read_truth_csv(src / "truth.csv", robots=host.robots)
+        parts.append((host.robots, table))
+        plant_file = src / "timing" / "plant.json"
+        if plant_file.exists():
+            plants[host.name] = json.loads(plant_file.read_text())
+        for sub, dest in (("can", "can"), ("trace", "trace"), ("mavlink", f"mavlink/{host.name}")):
+            for path in sorted((src / sub).glob("*")) if (src / sub).is_dir() else []:
+                if path.name == "bus_stats.json":
+                    bus_stats.update(json.loads(path.read_text()))
+                elif path.is_file():
+                    (out / dest).mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(path, out / dest / path.name)
+        for k in host.robots:
+            robot_timing = src / "timing" / f"robot{k}.json"
+            if robot_timing.exists():
+                (out / "timing").mkdir(parents=True, exist_ok=True)
+                shutil.copy2(robot_timing, out / "timing" / robot_timing.name)
+    columns, truth = merge_truth(parts, scenario.robot_count)
+    write_truth_csv(out / "truth.csv", columns, truth)
+    if bus_stats:
+        (out / "can").mkdir(parents=True, exist_ok=True)
+        (out / "can" / "bus_stats.json").write_text(json.dumps(bus_stats, indent=2) + "\n")
+    (out / "timing").mkdir(parents=True, exist_ok=True)
+    if plants:
+        merged = merge_plant_timing(plants, scenario.robot_count)
+        (out / "timing" / "plant.json").write_text(json.dumps(merged, indent=2) + "\n")
+    timing = collect_timing(out, scenario)
+    timing["hosts"] = {h.name: {"address": h.address, "robots": list(h.robots)} for h in deployment.hosts}
+    wall = float(timing["plant"]["wall_s"]) if isinstance(timing.get("plant"), dict) else 0.0
+    return RunRecord(scenario=scenario, mode="lockstep", truth=truth, columns=columns, wall_s=wall, timing=timing)
+
+
+def run_host(deployment: Deployment, name: str, out: Path, *, progress: bool = True, can: str = "auto",
+             hosts_timeout_s: float = HOSTS_TIMEOUT_S, collect_timeout_s: float = COLLECT_TIMEOUT_S) -> HostOutcome:
+    """Host ``name``'s part of a lockstep fleet run (see the module docstring). ``out``: this host's
+    run directory; on the coordinator the fleet's, with this host's own in ``out/hosts/NAME``.
+
+    Raises
+    ------
+    DeploymentError, runtime.scenario.ScenarioError
+        Bad input: nothing was started.
+    FleetError
+        The hosts could not start together (one missing, another scenario), or the coordinator could
+        not collect a host's results; names the host.
+    hil.launcher.RigError
+        As ``run_rig``.
+    """
+    spec = deployment.host(name)
+    scenario = fleet_scenario(deployment)
+    digest = scenario_digest(scenario)
+    host_dir = out / "hosts" / name if spec.coordinator else out
+    host_dir.mkdir(parents=True, exist_ok=True)
+    others = deployment.connects_to(name)
+    router = ZenohRouter(listen_also=[spec.endpoint], connect=[h.endpoint for h in others])
+    with router:
+        session = router.session
+        token = session.liveliness().declare_token(host_present_key(name, digest))
+        presence = HostPresence(session)
+        try:
+            _wait_for_hosts(presence, deployment, digest, hosts_timeout_s)
+            print(f"formation-sil host {name}: hosts {', '.join(h.name for h in deployment.hosts)} linked; "
+                  f"robots {', '.join(map(str, spec.robots))} here", file=sys.stderr, flush=True)
+            stop = threading.Event()
+            watcher = threading.Thread(target=_watch_hosts, args=(presence, stop, deployment), daemon=True)
+            watcher.start()
+            try:
+                rig = run_rig(scenario, "lockstep", host_dir, progress=progress, can=can, robots=spec.robots,
+                              router=router, zenoh_security=False)
+            finally:
+                stop.set()
+                watcher.join()
+            outcome = HostOutcome(rig, rig.failure, lost_hosts=list(presence.left), run_dir=host_dir)
+            if outcome.lost_hosts and outcome.failure is None:
+                outcome.failure = "host(s) {} left during the run".format(", ".join(
+                    f"{n} ({deployment.host(n).endpoint})" for n in outcome.lost_hosts))
+            ticks = None if rig.record is None else len(rig.record.truth)
+            result = {"ended": "completed" if outcome.failure is None else "failed", "failure": outcome.failure,
+                      "ticks": ticks, "interrupted": rig.interrupted}
+            if spec.coordinator:
+                if outcome.failure is None:
+                    results = _collect(session, presence, deployment, spec, out, collect_timeout_s)
+                    failed = {n: r["failure"] for n, r in results.items() if r.get("failure")}
+                    if failed:
+                        outcome.failure = "; ".join(f"host {n}: {why}" for n, why in failed.items())
+                outcome.run_dir = out
+            else:
+                coordinator = deployment.coordinator.name
+
+                def coordinator_left() -> bool:
+                    presence.poll()
+                    return coordinator not in presence.digests
+
+                if not _serve(session, spec, host_dir, result, coordinator_left, collect_timeout_s):
+                    print(f"formation-sil host {name}: the coordinator did not collect our results within "
+                          f"{collect_timeout_s:g} s; they stay in {host_dir}", file=sys.stderr, flush=True)
+            return outcome
+        finally:
+            presence.close()
+            token.undeclare()
+
+
+def main_host(deployment: Deployment, name: str, out: Path, *, progress: bool, can: str,
+              no_plots: bool) -> int:
+    """``formation-sil host``: run, then on the coordinator write the fleet's run directory; the exit
+    status (0, 3 a failure naming the host or process; 128 + signal)."""
+    from hil.rundir import report_text, write_run_directory
+
+    try:
+        outcome = run_host(deployment, name, out, progress=progress, can=can)
+    except (FleetError, RigError) as exc:
+        print(f"formation-sil host {name}: {exc}", file=sys.stderr)
+        return 3
+    rig = outcome.rig
+    if rig is not None and rig.interrupted:
+        print(f"formation-sil host {name}: {rig.failure}; what ran is in {outcome.run_dir}", file=sys.stderr)
+        return 128 + rig.interrupted
+    spec = deployment.host(name)
+    if spec.coordinator and outcome.failure is None:
+        try:
+            record = write_fleet_directory(deployment, fleet_scenario(deployment), out)
+        except (FleetError, RunDirectoryError, DeploymentError) as exc:
+            print(f"formation-sil host {name}: the hosts' results do not merge: {exc}", file=sys.stderr)
+            return 3
+        summary = write_run_directory(record, out, plots=not no_plots, truth_written=True)
+        print(report_text(summary))
+        print(f"run directory: {out}")
+    if outcome.failure is not None:
+        print(f"formation-sil host {name}: run failed: {outcome.failure}; this host's part is in "
+              f"{outcome.run_dir}", file=sys.stderr)
+        return 3
+    if not spec.coordinator:
+        print(f"formation-sil host {name}: done; this host's part is in {outcome.run_dir} (the coordinator, "
+              f"{deployment.coordinator.name}, has the fleet's run directory)", file=sys.stderr)
+    return 0
