@@ -1,0 +1,179 @@
+"""One fleet over two hosts (``formation-sil host``), each host a network namespace the test makes.
+
+Each test makes two namespaces (``fsil-<pid>-<n>a``, ``...b``) joined by a veth pair with addresses in
+10.213.X.0/24, a subnet that exists only inside them, ``lo`` up in each; runs one agent per namespace
+(``ip netns exec NS env ... python -m hil.cli host``); and removes everything in its finalizer, also
+when it fails: the agents it started (by pid), whatever else still runs inside the namespaces (their
+descendants, by pid, from ``ip netns pids``), then the namespaces (which takes their veth ends with
+them). Nothing listens or sends outside them: the routers listen on the namespaces' loopback and
+veth addresses only, with multicast scouting off.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.inprocess import run_inprocess
+from runtime.scenario import load_scenario
+from runtime.truth_csv import read_truth_csv
+
+ROOT = Path(__file__).resolve().parent.parent
+_COUNTER = itertools.count()
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
+
+
+def _netns_usable() -> str | None:
+    """Why namespaces cannot be made here (None: they can)."""
+    if shutil.which("ip") is None:
+        return "no ip command (iproute2)"
+    if os.geteuid() != 0:
+        return "making network namespaces needs root"
+    probe = f"fsil-{os.getpid()}-probe"
+    made = _ip("netns", "add", probe, check=False)
+    if made.returncode != 0:
+        return f"ip netns add failed: {made.stderr.strip()}"
+    _ip("netns", "del", probe, check=False)
+    return None
+
+
+_WHY_NOT = _netns_usable()
+pytestmark = pytest.mark.skipif(_WHY_NOT is not None, reason=f"no network namespaces: {_WHY_NOT}")
+
+
+@dataclass
+class TwoHosts:
+    """Two namespaces joined by a veth pair, and the agents the test starts in them."""
+
+    names: tuple[str, str]
+    veths: tuple[str, str]
+    addresses: tuple[str, str]
+    agents: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+
+    def start(self, host: str, ns: str, deployment: Path, out: Path, log: Path) -> subprocess.Popen[bytes]:
+        # This environment, as a host's would be (OPENBLAS_CORETYPE among it: without it OpenBLAS picked
+        # other kernels in the namespaces than in this process, and the truth differed in the last bits).
+        env = [f"PYTHONPATH={ROOT}", "FORMATION_SIL_PURE_PYTHON=1", "PYTHONUNBUFFERED=1"]
+        with open(log, "wb") as sink:
+            agent = subprocess.Popen(
+                ["ip", "netns", "exec", ns, "env", *env, sys.executable, "-m", "hil.cli", "host",
+                 "--deployment", str(deployment), "--name", host, "--out", str(out), "--quiet", "--no-plots"],
+                stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT)
+        self.agents[host] = agent  # ip and env exec: this pid becomes the agent's python
+        return agent
+
+    def pids_inside(self) -> list[int]:
+        pids: list[int] = []
+        for ns in self.names:
+            listed = _ip("netns", "pids", ns, check=False)
+            pids += [int(p) for p in listed.stdout.split()] if listed.returncode == 0 else []
+        return pids
+
+
+def _make() -> TwoHosts:
+    """Names unique to this test process and test (namespaces, veth ends of at most 15 characters)."""
+    pid, n = os.getpid(), next(_COUNTER)
+    subnet = 20 + (pid * 7 + n) % 200
+    tag = f"{pid % 100000}{n}"
+    return TwoHosts(names=(f"fsil-{pid}-{n}a", f"fsil-{pid}-{n}b"), veths=(f"fs{tag}a", f"fs{tag}b"),
+                    addresses=(f"10.213.{subnet}.1", f"10.213.{subnet}.2"))
+
+
+def _teardown(hosts: TwoHosts) -> list[str]:
+    """Stop what we started, remove the namespaces; what was left behind, for the test to fail on."""
+    problems: list[str] = []
+    for agent in hosts.agents.values():
+        if agent.poll() is None:
+            agent.send_signal(signal.SIGTERM)
+    for name, agent in hosts.agents.items():
+        try:
+            agent.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            problems.append(f"agent {name} (pid {agent.pid}) ignored SIGTERM")
+            agent.kill()
+            agent.wait()
+    deadline = time.monotonic() + 10
+    while (left := hosts.pids_inside()) and time.monotonic() < deadline:
+        time.sleep(0.1)  # the agents' children end by their lifeline once the agent is gone
+    for pid in left:
+        problems.append(f"pid {pid} still ran in a namespace after its agent ended")
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    for ns in hosts.names:
+        _ip("netns", "del", ns, check=False)
+    listed = _ip("netns", "list", check=False).stdout
+    problems += [f"namespace {ns} is still there" for ns in hosts.names if ns in listed]
+    links = _ip("-o", "link", "show", check=False).stdout
+    problems += [f"veth {v} is still there" for v in hosts.veths if f" {v}@" in links or f" {v}:" in links]
+    return problems
+
+
+@pytest.fixture
+def two_hosts() -> Iterator[TwoHosts]:
+    hosts = _make()
+    problems: list[str] = []
+    try:
+        for ns in hosts.names:
+            _ip("netns", "add", ns)
+        _ip("link", "add", hosts.veths[0], "type", "veth", "peer", "name", hosts.veths[1])
+        for ns, veth, address in zip(hosts.names, hosts.veths, hosts.addresses, strict=True):
+            _ip("link", "set", veth, "netns", ns)
+            _ip("-n", ns, "addr", "add", f"{address}/24", "dev", veth)
+            _ip("-n", ns, "link", "set", veth, "up")
+            _ip("-n", ns, "link", "set", "lo", "up")
+        yield hosts
+    finally:
+        problems = _teardown(hosts)
+    assert not problems, problems
+
+
+def _deployment(tmp_path: Path, hosts: TwoHosts, robots: tuple[list[int], list[int]], duration_s: float) -> Path:
+    path = tmp_path / "deployment.toml"
+    path.write_text(
+        f"duration_s = {duration_s}\nport = 7447\n\n"
+        f'[[hosts]]\nname = "a"\naddress = "{hosts.addresses[0]}"\nrobots = {robots[0]}\ncoordinator = true\n\n'
+        f'[[hosts]]\nname = "b"\naddress = "{hosts.addresses[1]}"\nrobots = {robots[1]}\n')
+    return path
+
+
+def test_the_default_fleet_split_over_two_hosts_gives_the_in_process_truth_bit_for_bit(
+        two_hosts: TwoHosts, tmp_path: Path) -> None:
+    deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), 1.0)
+    b = two_hosts.start("b", two_hosts.names[1], deployment, tmp_path / "b", tmp_path / "b.log")
+    a = two_hosts.start("a", two_hosts.names[0], deployment, tmp_path / "a", tmp_path / "a.log")
+    codes = {name: agent.wait(timeout=300) for name, agent in (("a", a), ("b", b))}
+    logs = {name: (tmp_path / f"{name}.log").read_text(errors="replace") for name in "ab"}
+    assert codes == {"a": 0, "b": 0}, logs
+    assert "hosts a, b linked" in logs["a"] and "hosts a, b linked" in logs["b"]
+
+    columns, fleet = read_truth_csv(tmp_path / "a" / "truth.csv")
+    reference = run_inprocess(load_scenario().with_overrides(duration_s=1.0), progress=False)
+    assert columns == reference.columns
+    assert fleet.shape == reference.truth.shape == (500, 46)
+    assert np.array_equal(fleet, reference.truth)  # bit for bit
+    # each host simulated only its robots: its truth has their columns, nothing of the other's
+    _, part_b = read_truth_csv(tmp_path / "b" / "truth.csv", robots=(3, 4))
+    assert np.array_equal(part_b, reference.truth[:, [0, *range(28, 46)]])
+    assert (tmp_path / "a" / "hosts" / "b" / "truth.csv").read_bytes() == (tmp_path / "b" / "truth.csv").read_bytes()
+    # one candump log per bus, from whichever host ran it; every robot's timing; the summary
+    assert sorted(p.name for p in (tmp_path / "a" / "can").glob("vcan*.log")) == [f"vcan{k}.log" for k in range(5)]
+    assert sorted(p.name for p in (tmp_path / "a" / "timing").glob("robot*.json")) == [f"robot{k}.json"
+                                                                                     for k in range(5)]
+    assert not list((tmp_path / "b").glob("can/vcan[012].log"))
+    assert (tmp_path / "a" / "summary.json").exists()
