@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 from hil.inprocess import run_inprocess
+from hil.metrics import TruthView
 from runtime.scenario import load_scenario
 from runtime.truth_csv import read_truth_csv
 
@@ -177,3 +178,42 @@ def test_the_default_fleet_split_over_two_hosts_gives_the_in_process_truth_bit_f
                                                                                      for k in range(5)]
     assert not list((tmp_path / "b").glob("can/vcan[012].log"))
     assert (tmp_path / "a" / "summary.json").exists()
+
+
+def _wait_for(condition, timeout_s: float, what: str) -> None:  # noqa: ANN001
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"not within {timeout_s} s: {what}"
+        time.sleep(0.05)
+
+
+def test_a_killed_agent_ends_the_run_on_the_other_host_naming_it_and_leaves_nothing_running(
+        two_hosts: TwoHosts, tmp_path: Path) -> None:
+    deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), 3.0)
+    b = two_hosts.start("b", two_hosts.names[1], deployment, tmp_path / "b", tmp_path / "b.log")
+    a = two_hosts.start("a", two_hosts.names[0], deployment, tmp_path / "a", tmp_path / "a.log")
+    plant_log = tmp_path / "b" / "logs" / "plant.log"
+
+    def b_has_run_a_while() -> bool:
+        lines = plant_log.read_text().split() if plant_log.exists() else []
+        return any(w == "PROGRESS" and float(lines[i + 2]) >= 0.2 for i, w in enumerate(lines[:-2]))
+
+    _wait_for(b_has_run_a_while, 120, "host b's plant past 0.2 s")
+    b.send_signal(signal.SIGKILL)  # the agent outright: no handler runs; its children follow their lifeline
+    assert b.wait(timeout=30) == -signal.SIGKILL
+    _wait_for(lambda: not _ip("netns", "pids", two_hosts.names[1]).stdout.split(), 20,
+              "every process of host b gone")
+    code = a.wait(timeout=120)
+    log = (tmp_path / "a.log").read_text(errors="replace")
+    assert code == 3, log
+    assert f"host b (tcp/{two_hosts.addresses[1]}:7447, robots 3, 4) left" in log
+    assert f"run failed: host(s) b (tcp/{two_hosts.addresses[1]}:7447) left during the run" in log
+    # host a ran to the end with its own robots, and they kept (i) and (ii) among themselves
+    _, part_a = read_truth_csv(tmp_path / "a" / "hosts" / "a" / "truth.csv", robots=(0, 1, 2))
+    assert len(part_a) == 1500
+    scenario = load_scenario()
+    hx, hy = TruthView.of(np.hstack([part_a, np.zeros((1500, 18))]), 5).points(scenario.offset_m)
+    distance = {(i, j): np.hypot(hx[:, i] - hx[:, j], hy[:, i] - hy[:, j]) for i, j in ((0, 1), (0, 2), (1, 2))}
+    assert min(float(d.min()) for d in distance.values()) > scenario.bounds.l_min_m  # (ii)
+    assert max(float(d.max()) for d in distance.values()) < scenario.bounds.l_max_m  # (i): all three started connected
+    assert not two_hosts.pids_inside()
