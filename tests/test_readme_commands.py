@@ -49,6 +49,8 @@ SHORT_RUNS: dict[str, tuple[list[str], str]] = {
     # firmware, with no driver on its bus, sends nothing and gives up after --wait (exit 3, named below).
     "formation-sil plant": (["--duration", "0.2"], r""),
     "formation-sil firmware": (["--robot", "1", "--no-mavlink", "--arm", "--wait", "1"], r""),
+    # a deployment of one host on loopback (tests/test_multihost.py runs two in network namespaces)
+    "formation-sil host": (["--name", "solo", "--quiet", "--no-plots"], r"\(i\) connectivity kept[^|]*\| PASS"),
 }
 EXIT_STATUS = {"formation-sil firmware": 3}  # what a command run alone, as here, exits with; 0 if not named
 
@@ -92,6 +94,13 @@ def test_readme_command_runs(command: str, run_dir: Path, tmp_path: Path) -> Non
         args = [str(run_dir), "--out", str(tmp_path / "run.mcap")]
     elif command == "formation-sil run":
         args = [*args, "--out", str(tmp_path / "run")]
+    elif command == "formation-sil host":
+        from runtime.zenoh_setup import free_loopback_port
+
+        (tmp_path / "deploy.toml").write_text(f'duration_s = 1.0\n[[hosts]]\nname = "solo"\naddress = "127.0.0.1"\n'
+                                              f"port = {free_loopback_port()}\nrobots = [0, 1, 2, 3, 4]\n"
+                                              "coordinator = true\n")
+        args = ["--deployment", str(tmp_path / "deploy.toml"), *args, "--out", str(tmp_path / "fleet")]
     with contextlib.ExitStack() as stack:
         if command in ("formation-sil plant", "formation-sil firmware"):
             from hil.vcan_medium import VcanMedium
