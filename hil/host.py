@@ -111,7 +111,7 @@ def merge_truth(parts: Sequence[tuple[Sequence[int], np.ndarray]], robot_count: 
     >>> a = np.array([[0.0, *range(9)], [0.002, *range(9)]])
     >>> b = np.array([[0.0, *range(9, 18)]])
     >>> cols, t = merge_truth([((1,), a), ((0,), b)], 2)
-    >>> cols[:3], t.shape, t[0, 1], t[0, 10]
+    >>> cols[:3], t.shape, float(t[0, 1]), float(t[0, 10])
     (['t', 'x0', 'y0'], (1, 19), 9.0, 0.0)
     """
     placed = [k for robots, _ in parts for k in robots]

@@ -31,7 +31,9 @@ def _name(name: str) -> str:
 
 
 def host_present_key(name: str, digest: str) -> str:
-    """>>> host_present_key("a", "0123456789abcdef")
+    """A host agent's presence token: its name and the scenario digest.
+
+    >>> host_present_key("a", "0123456789abcdef")
     'formation/v1/fleet/host/a/present/0123456789abcdef'
     """
     if not _DIGEST.fullmatch(digest):
@@ -40,7 +42,9 @@ def host_present_key(name: str, digest: str) -> str:
 
 
 def host_present_key_all() -> str:
-    """>>> host_present_key_all()
+    """Every host's presence token.
+
+    >>> host_present_key_all()
     'formation/v1/fleet/host/*/present/*'
     """
     return f"{_FLEET}/*/present/*"
@@ -63,7 +67,9 @@ def parse_host_present_key(key: str) -> tuple[str, str] | None:
 
 
 def host_result_key(name: str) -> str:
-    """>>> host_result_key("a")
+    """Host ``name``'s result, a queryable once its rig run has ended.
+
+    >>> host_result_key("a")
     'formation/v1/fleet/host/a/result'
     """
     return f"{_FLEET}/{_name(name)}/result"
@@ -79,7 +85,9 @@ def host_files_key(name: str) -> str:
 
 
 def host_file_key(name: str, path: str) -> str:
-    """>>> host_file_key("a", "can/vcan0.log")
+    """One file of host ``name``'s run directory, ``path`` relative to it.
+
+    >>> host_file_key("a", "can/vcan0.log")
     'formation/v1/fleet/host/a/file/can/vcan0.log'
     """
     chunks = path.split("/")

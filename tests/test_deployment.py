@@ -85,3 +85,16 @@ def test_no_hosts_and_an_unreadable_file_are_refused(tmp_path: Path) -> None:
         parse_deployment("seed = 1\n")
     with pytest.raises(DeploymentError, match=r"cannot read deployment file .*nope.toml"):
         load_deployment(tmp_path / "nope.toml")
+
+
+def test_doctests_of_the_fleet_modules() -> None:
+    import doctest
+
+    import hil.host
+    import protocols.fleet
+    import runtime.deployment
+    import runtime.truth_csv
+
+    for module in (runtime.deployment, protocols.fleet, hil.host, runtime.truth_csv):
+        result = doctest.testmod(module)
+        assert result.attempted > 0 and result.failed == 0, module.__name__
