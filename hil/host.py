@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from firmware_py.process import NEIGHBOUR_WAIT_S
 from hil.inprocess import RunRecord
 from hil.launcher import RigError, RigOutcome, collect_timing, run_rig
 from plant.simulator import truth_columns
@@ -57,6 +58,7 @@ from protocols.fleet import (
     parse_host_present_key,
 )
 from runtime.deployment import Deployment, DeploymentError, HostSpec
+from runtime.rigargs import COMMAND_TIMEOUT_S
 from runtime.scenario import Scenario, load_scenario
 from runtime.truth_csv import RunDirectoryError, read_truth_csv, write_truth_csv
 from runtime.zenoh_setup import ZenohRouter
@@ -91,6 +93,22 @@ def fleet_scenario(deployment: Deployment) -> Scenario:
     scenario = scenario.with_overrides(**changes) if changes else scenario
     deployment.check_robots(scenario.robot_count)
     return scenario
+
+
+def host_command_timeout_s(lease_s: float) -> float:
+    """How long [s, wall] a host's plant waits for a robot's command in one lockstep tick before it marks
+    the robot dead: the rig's own timeout plus what a firmware may wait, in that tick, for a neighbour
+    behind a cut link: until the router drops the link (the lease, plus up to a quarter of it before the
+    next check) or until it gives the neighbour up on its own (``NEIGHBOUR_WAIT_S``), whichever comes
+    first. Without it, host a's plant would mark host a's own robots dead while they wait to learn that
+    host b is gone.
+
+    >>> host_command_timeout_s(2.0)
+    4.5
+    >>> host_command_timeout_s(60.0)
+    7.0
+    """
+    return COMMAND_TIMEOUT_S + min(1.25 * lease_s, NEIGHBOUR_WAIT_S)
 
 
 def scenario_digest(scenario: Scenario) -> str:
@@ -375,7 +393,8 @@ def run_host(deployment: Deployment, name: str, out: Path, *, progress: bool = T
     host_dir = out / "hosts" / name if spec.coordinator else out
     host_dir.mkdir(parents=True, exist_ok=True)
     others = deployment.connects_to(name)
-    router = ZenohRouter(listen_also=[spec.endpoint], connect=[h.endpoint for h in others])
+    router = ZenohRouter(listen_also=[spec.endpoint], connect=[h.endpoint for h in others],
+                         lease_s=deployment.lease_s)
     with router:
         session = router.session
         token = session.liveliness().declare_token(host_present_key(name, digest))
@@ -389,7 +408,8 @@ def run_host(deployment: Deployment, name: str, out: Path, *, progress: bool = T
             watcher.start()
             try:
                 rig = run_rig(scenario, "lockstep", host_dir, progress=progress, can=can, robots=spec.robots,
-                              router=router, zenoh_security=False)
+                              router=router, zenoh_security=False,
+                              command_timeout_s=host_command_timeout_s(deployment.lease_s))
             finally:
                 stop.set()
                 watcher.join()

@@ -6,6 +6,8 @@ A TOML file names the hosts, their addresses and which robots each runs::
     seed = 1                  # optional: override the scenario's seed
     duration_s = 60.0         # optional: override its duration [s]
     port = 7447               # optional: the TCP port every host's Zenoh router listens on for the others
+    lease_s = 2.0             # optional: the routers' Zenoh lease [s], in [0.5, 60]: a link silent this
+                              # long is dropped, and the hosts behind it are seen to leave (default 2 s)
 
     [[hosts]]
     name = "a"                # [A-Za-z0-9_-], 1..32 characters, unique
@@ -36,8 +38,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 DEFAULT_PORT = 7447
+DEFAULT_LEASE_S = 2.0  # zenoh's own is 10 s: see Deployment.lease_s
+LEASE_RANGE_S = (0.5, 60.0)
 _NAME = re.compile(r"[A-Za-z0-9_-]{1,32}")
-_TOP_KEYS = ("scenario", "seed", "duration_s", "port", "hosts")
+_TOP_KEYS = ("scenario", "seed", "duration_s", "port", "lease_s", "hosts")
 _HOST_KEYS = ("name", "address", "robots", "coordinator", "port")
 _MAX_ROBOT = 255
 
@@ -93,12 +97,20 @@ class Deployment:
         The scenario file (resolved against the deployment file's directory), None: the embedded default.
     seed : int | None
     duration_s : float | None
+    lease_s : float
+        The lease [s] every host's router announces on its links (zenoh's ``transport/link/tx/lease``;
+        a keep-alive every quarter of it): a link silent this long is dropped and the hosts behind it
+        are seen to leave. Zenoh's default, 10 s, is longer than a firmware waits for a neighbour's
+        state (5 s) before it gives the neighbour up on its own: a cut link would be seen as robots
+        gone silent, not as a host gone. 2 s is seen within 2.5 s, and keep-alives every 0.5 s leave
+        room for a loaded host or a lossy link (one lost keep-alive is not a cut).
     """
 
     hosts: tuple[HostSpec, ...]
     scenario: Path | None = None
     seed: int | None = None
     duration_s: float | None = None
+    lease_s: float = DEFAULT_LEASE_S
 
     def host(self, name: str) -> HostSpec:
         """The host called ``name``.
@@ -254,8 +266,12 @@ def parse_deployment(text: str, source: str = "deployment", base: Path | None = 
     if duration is not None and (isinstance(duration, bool) or not isinstance(duration, int | float)
                                  or not 0.1 <= duration <= 3600):
         raise DeploymentError(f"deployment key 'duration_s' must be in [0.1, 3600] s; got {duration!r}")
+    lease = raw.get("lease_s", DEFAULT_LEASE_S)
+    low, high = LEASE_RANGE_S
+    if isinstance(lease, bool) or not isinstance(lease, int | float) or not low <= lease <= high:
+        raise DeploymentError(f"deployment key 'lease_s' must be in [{low:g}, {high:g}] s; got {lease!r}")
     path = None if scenario is None else (base or Path()) / scenario
-    return Deployment(hosts, path, seed, None if duration is None else float(duration))
+    return Deployment(hosts, path, seed, None if duration is None else float(duration), float(lease))
 
 
 def load_deployment(path: str | Path) -> Deployment:

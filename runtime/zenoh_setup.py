@@ -473,7 +473,8 @@ def _config(settings: Mapping[str, Any]) -> zenoh.Config:
 
 
 def router_config(port: int, *, security: RouterSecurity | None = None, tls: TlsFiles | None = None,
-                  listen_also: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
+                  listen_also: Sequence[str] = (), connect: Sequence[str] = (),
+                  lease_s: float | None = None) -> zenoh.Config:
     """Configuration of the rig's routing session: listens on ``tcp/127.0.0.1:{port}`` only.
 
     With ``security``: it authenticates every session against the
@@ -483,17 +484,26 @@ def router_config(port: int, *, security: RouterSecurity | None = None, tls: Tls
     A host of a fleet spread over several (``hil.host``): ``listen_also``, further endpoints it listens
     on (``tcp/ADDRESS:PORT`` of the host's own address, for the other hosts' routers), and
     ``connect``, the other routers' endpoints it connects to (zenoh retries until they listen).
-    Multicast scouting and gossip stay off: it talks to exactly these endpoints.
+    Multicast scouting and gossip stay off: it talks to exactly these endpoints. ``lease_s`` [s]: the
+    lease the router announces on its links (zenoh's ``transport/link/tx/lease``, 10 s by default; it
+    sends a keep-alive every quarter of it): a peer that hears nothing from it for that long drops the
+    link, and with it every liveliness token that came over it. Each side of a link announces its own,
+    so a shorter one here leaves its clients' keep-alives as they are.
 
     Raises
     ------
     ValueError
-        If ``port`` is not an int in [1, 65535], or ``tls`` lacks the router's certificate or key.
+        If ``port`` is not an int in [1, 65535], ``tls`` lacks the router's certificate or key, or
+        ``lease_s`` is not in [0.1, 3600] s.
     """
     settings = _confined_settings("router", [loopback_endpoint(port, "tls" if tls else "tcp"), *listen_also],
                                   list(connect))
     # with no scouting and nothing to connect to, open()'s default 500 ms wait for peers is dead time
     settings["scouting/delay"] = 0
+    if lease_s is not None:
+        if isinstance(lease_s, bool) or not isinstance(lease_s, int | float) or not 0.1 <= lease_s <= 3600:
+            raise ValueError(f"lease_s must be in [0.1, 3600] s, got {lease_s!r}")
+        settings["transport/link/tx/lease"] = round(lease_s * 1000)
     if security is not None:
         settings["transport/auth/usrpwd/dictionary_file"] = str(security.dictionary_file)
         if security.access_control is not None:
@@ -596,6 +606,8 @@ class ZenohRouter:
         Listen on ``tls/127.0.0.1:PORT`` with that certificate.
     listen_also, connect : sequence of str
         A host of a fleet over several hosts: see :func:`router_config`.
+    lease_s : float, optional
+        The lease it announces on its links [s] (see :func:`router_config`); zenoh's 10 s by default.
 
     Attributes
     ----------
@@ -614,7 +626,8 @@ class ZenohRouter:
     """
 
     def __init__(self, port: int | None = None, *, attempts: int = 5, security: RouterSecurity | None = None,
-                 tls: TlsFiles | None = None, listen_also: Sequence[str] = (), connect: Sequence[str] = ()) -> None:
+                 tls: TlsFiles | None = None, listen_also: Sequence[str] = (), connect: Sequence[str] = (),
+                 lease_s: float | None = None) -> None:
         if port is not None:
             loopback_endpoint(port)  # validates
         if isinstance(attempts, bool) or not isinstance(attempts, int) or attempts < 1:
@@ -625,6 +638,7 @@ class ZenohRouter:
         self._tls = tls
         self._listen_also = tuple(listen_also)
         self._connect = tuple(connect)
+        self._lease_s = lease_s
         self._session: zenoh.Session | None = None
         self._port: int | None = None
 
@@ -653,7 +667,8 @@ class ZenohRouter:
             port = self._requested_port if self._requested_port is not None else free_loopback_port()
             try:
                 config = router_config(port, security=self._security, tls=self._tls,
-                                       listen_also=self._listen_also, connect=self._connect)
+                                       listen_also=self._listen_also, connect=self._connect,
+                                       lease_s=self._lease_s)
             except zenoh.ZError as exc:  # zenoh checks every key and value as it is set
                 raise ZenohSetupError(f"zenoh refused the router's configuration: {exc}") from exc
             try:

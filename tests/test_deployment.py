@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from runtime.deployment import DEFAULT_PORT, DeploymentError, load_deployment, parse_deployment
+from runtime.deployment import DEFAULT_LEASE_S, DEFAULT_PORT, DeploymentError, load_deployment, parse_deployment
 
 GOOD = """
 scenario = "fleet.toml"
@@ -32,6 +32,8 @@ def test_a_deployment_names_hosts_addresses_robots_and_who_connects_to_whom(tmp_
     (tmp_path / "deploy.toml").write_text(GOOD)
     d = load_deployment(tmp_path / "deploy.toml")
     assert d.scenario == tmp_path / "fleet.toml" and d.seed == 4 and d.duration_s == 2.5
+    assert d.lease_s == DEFAULT_LEASE_S == 2.0
+    assert parse_deployment(GOOD.replace("seed = 4", "lease_s = 5")).lease_s == 5.0
     a, b = d.hosts
     assert (a.name, a.address, a.robots, a.port, a.coordinator) == ("a", "10.213.7.1", (0, 1, 2), DEFAULT_PORT, True)
     assert (b.name, b.robots, b.port, b.coordinator, b.endpoint) == ("b-2", (3, 4), 7500, False, "tcp/[fd00::2]:7500")
@@ -67,6 +69,8 @@ def test_a_deployment_names_hosts_addresses_robots_and_who_connects_to_whom(tmp_
     (("coordinator = true", 'coordinator = "yes"'), r"'hosts\[0\].coordinator' must be true or false"),
     (("seed = 4", "seed = -1"), r"'seed' must be an integer in \[0, 2\^63\)"),
     (("duration_s = 2.5", "duration_s = 0.01"), r"'duration_s' must be in \[0.1, 3600\] s"),
+    (("seed = 4", "lease_s = 0.2"), r"'lease_s' must be in \[0.5, 60\] s; got 0.2"),
+    (("seed = 4", 'lease_s = "2"'), r"'lease_s' must be in \[0.5, 60\] s; got '2'"),
     (("seed = 4", "sede = 4"), r"unknown deployment key 'sede' \(known: scenario, seed"),
     (('name = "a"', 'nme = "a"'), r"unknown deployment key 'hosts\[0\].nme'"),
     (('address = "10.213.7.1"\n', ""), r"missing deployment key 'hosts\[0\].address'"),

@@ -187,18 +187,65 @@ def _wait_for(condition, timeout_s: float, what: str) -> None:  # noqa: ANN001
         time.sleep(0.05)
 
 
+def _plant_past(run_dir: Path, t_s: float) -> bool:
+    """Whether the plant of the host whose run directory is ``run_dir`` reported simulated time >= ``t_s``."""
+    plant_log = run_dir / "logs" / "plant.log"
+    words = plant_log.read_text().split() if plant_log.exists() else []
+    return any(w == "PROGRESS" and float(words[i + 2]) >= t_s for i, w in enumerate(words[:-2]))
+
+
+def _kept_i_and_ii(part: np.ndarray, robots: tuple[int, ...]) -> tuple[bool, bool]:
+    """(i) and (ii) among ``robots`` over a host's truth ``part`` (columns t, then those robots' nine):
+    every pair connected at the start (within L_max) stays within L_max, every pair stays beyond L_min,
+    at every tick. (i) holds trivially for robots of which no two start connected (3 and 4: 2.9 m)."""
+    scenario = load_scenario()
+    full = np.zeros((len(part), 1 + 9 * scenario.robot_count))
+    full[:, 0] = part[:, 0]
+    for i, k in enumerate(robots):
+        full[:, 1 + 9 * k:10 + 9 * k] = part[:, 1 + 9 * i:10 + 9 * i]
+    hx, hy = TruthView.of(full, scenario.robot_count).points(scenario.offset_m)
+    distance = [np.hypot(hx[:, i] - hx[:, j], hy[:, i] - hy[:, j]) for i, j in itertools.combinations(robots, 2)]
+    connected = [d for d in distance if d[0] < scenario.bounds.l_max_m]
+    return (all(float(d.max()) < scenario.bounds.l_max_m for d in connected),
+            min(float(d.min()) for d in distance) > scenario.bounds.l_min_m)
+
+
+def test_a_cut_link_is_seen_by_the_lease_and_each_host_runs_its_robots_to_the_end_naming_the_other(
+        two_hosts: TwoHosts, tmp_path: Path) -> None:
+    deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), 3.0)
+    b = two_hosts.start("b", two_hosts.names[1], deployment, tmp_path / "b", tmp_path / "b.log")
+    a = two_hosts.start("a", two_hosts.names[0], deployment, tmp_path / "a", tmp_path / "a.log")
+    _wait_for(lambda: _plant_past(tmp_path / "b", 0.2), 120, "host b's plant past 0.2 s")
+    _ip("-n", two_hosts.names[0], "link", "set", two_hosts.veths[0], "down")  # the cable out of host a
+    codes = {"a": a.wait(timeout=120), "b": b.wait(timeout=120)}
+    logs = {name: (tmp_path / f"{name}.log").read_text(errors="replace") for name in "ab"}
+    assert codes == {"a": 3, "b": 3}, logs
+    address_a, address_b = two_hosts.addresses
+    assert f"host b (tcp/{address_b}:7447, robots 3, 4) left: its agent or the link to it is gone" in logs["a"]
+    assert f"run failed: host(s) b (tcp/{address_b}:7447) left during the run" in logs["a"]
+    assert f"host a (tcp/{address_a}:7447, robots 0, 1, 2) left" in logs["b"]
+    assert f"run failed: host(s) a (tcp/{address_a}:7447) left during the run" in logs["b"]
+    for host, run_dir, ours, theirs in (("a", tmp_path / "a" / "hosts" / "a", (0, 1, 2), (3, 4)),
+                                        ("b", tmp_path / "b", (3, 4), (0, 1, 2))):
+        # the other host's robots went with their liveliness (the lease, 2 s), before a firmware's own
+        # 5 s give-up, and before the plant's command timeout could mark one of ours dead
+        robot_logs = {k: (run_dir / "logs" / f"robot{k}.log").read_text() for k in ours}
+        for k, text in robot_logs.items():
+            assert any(f"neighbour {j} left (liveliness lost)" in text for j in theirs), (host, k, text)
+            assert "treating them as lost" not in text, (host, k, text)
+        assert "no voltage command" not in (run_dir / "logs" / "plant.log").read_text(), host
+        _, part = read_truth_csv(run_dir / "truth.csv", robots=ours)
+        assert len(part) == 1500, host  # to the end
+        assert _kept_i_and_ii(part, ours) == (True, True), host
+    assert not two_hosts.pids_inside()
+
+
 def test_a_killed_agent_ends_the_run_on_the_other_host_naming_it_and_leaves_nothing_running(
         two_hosts: TwoHosts, tmp_path: Path) -> None:
     deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), 3.0)
     b = two_hosts.start("b", two_hosts.names[1], deployment, tmp_path / "b", tmp_path / "b.log")
     a = two_hosts.start("a", two_hosts.names[0], deployment, tmp_path / "a", tmp_path / "a.log")
-    plant_log = tmp_path / "b" / "logs" / "plant.log"
-
-    def b_has_run_a_while() -> bool:
-        lines = plant_log.read_text().split() if plant_log.exists() else []
-        return any(w == "PROGRESS" and float(lines[i + 2]) >= 0.2 for i, w in enumerate(lines[:-2]))
-
-    _wait_for(b_has_run_a_while, 120, "host b's plant past 0.2 s")
+    _wait_for(lambda: _plant_past(tmp_path / "b", 0.2), 120, "host b's plant past 0.2 s")
     b.send_signal(signal.SIGKILL)  # the agent outright: no handler runs; its children follow their lifeline
     assert b.wait(timeout=30) == -signal.SIGKILL
     _wait_for(lambda: not _ip("netns", "pids", two_hosts.names[1]).stdout.split(), 20,
@@ -211,9 +258,5 @@ def test_a_killed_agent_ends_the_run_on_the_other_host_naming_it_and_leaves_noth
     # host a ran to the end with its own robots, and they kept (i) and (ii) among themselves
     _, part_a = read_truth_csv(tmp_path / "a" / "hosts" / "a" / "truth.csv", robots=(0, 1, 2))
     assert len(part_a) == 1500
-    scenario = load_scenario()
-    hx, hy = TruthView.of(np.hstack([part_a, np.zeros((1500, 18))]), 5).points(scenario.offset_m)
-    distance = {(i, j): np.hypot(hx[:, i] - hx[:, j], hy[:, i] - hy[:, j]) for i, j in ((0, 1), (0, 2), (1, 2))}
-    assert min(float(d.min()) for d in distance.values()) > scenario.bounds.l_min_m  # (ii)
-    assert max(float(d.max()) for d in distance.values()) < scenario.bounds.l_max_m  # (i): all three started connected
+    assert _kept_i_and_ii(part_a, (0, 1, 2)) == (True, True)  # (i): all three started connected
     assert not two_hosts.pids_inside()
