@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
 import subprocess
 import sys
@@ -45,6 +46,8 @@ SHORT_RUNS: dict[str, tuple[list[str], str]] = {
                          r"lockstep CAN path, 2 robots x 50 ticks"),
     "tools.bench_zenoh": (["--robots", "2", "--ticks", "50", "--warmup", "10"], r"ticks/s \(slowest robot"),
     "tools.bench_scale": (["--fleets", "2", "--seconds", "0.5"], r"\n +2 +[0-9.]+ / +[0-9.]+"),
+    # as root (network namespaces); anyone else: exit 2 with one line, checked below
+    "tools.bench_multihost": (["--duration", "0.5"], r"between the hosts: [0-9]+ B/tick .*\n.*one host [0-9.]+ ms"),
     # On a medium started here (and, for the firmware, a router): the plant runs 0.2 s and exits 0; the
     # firmware, with no driver on its bus, sends nothing and gives up after --wait (exit 3, named below).
     "formation-sil plant": (["--duration", "0.2"], r""),
@@ -115,6 +118,10 @@ def test_readme_command_runs(command: str, run_dir: Path, tmp_path: Path) -> Non
                 args = [*args, "--can", f"{can}1", "--zenoh", router.endpoint, "--out", str(tmp_path / "fw")]
         done = subprocess.run(head + args, capture_output=True, text=True, timeout=240, cwd=tmp_path)
     status = EXIT_STATUS.get(command, 0)
+    if command == "tools.bench_multihost" and os.geteuid() != 0:
+        assert (done.returncode, done.stderr) == (2, "bench_multihost: cannot run here: making network namespaces "
+                                                     "needs root\n")
+        return
     assert done.returncode == status, f"{' '.join(head + args)} exited {done.returncode}:\n{done.stderr[-3000:]}"
     assert re.search(expected, done.stdout), f"{command}: {expected!r} not in its output:\n{done.stdout[-3000:]}"
     if command == "formation-sil mcap":

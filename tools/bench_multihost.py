@@ -1,0 +1,332 @@
+"""Benchmark: one fleet over two hosts (network namespaces) against the same fleet on one host.
+
+    sudo python -m tools.bench_multihost [--fleet default|chain16|both] [--duration S]
+
+For each fleet (``default``: the embedded scenario, 1 + 4 robots, split 3/2; ``chain16``: 1 + 15
+robots in a chain, built here from ``runtime/scenarios/chain8.toml``, split 8/8) it
+
+1. makes two network namespaces joined by a veth pair (10.213.X.1 and .2, addresses that exist only
+   inside them; ``lo`` up in each) and runs ``formation-sil host`` in each (lockstep); and
+2. makes a third namespace (``lo`` only) and runs ``formation-sil run`` of the same scenario there.
+
+While a run is on, it samples, when the plant's progress line first passes 20 % and then 80 % of the
+run's ticks, the veth's byte counters in host a's namespace (``ip -s -j link``: Ethernet frames with
+their headers, both directions) and the CPU time of every process in each namespace
+(``/proc/PID/stat``, all of them alive then): bytes per tick between the hosts, and CPU per tick per
+host, over the same window of ticks. It also prints the bytes over the whole of the two agents' run
+(start-up barrier and the coordinator collecting the other host's files included).
+
+Needs root (network namespaces); exits 2 with one line otherwise. Everything it makes it removes,
+also on failure (Ctrl-C included): its processes by pid, then the namespaces. Nothing listens or
+sends outside them (multicast scouting off, explicit endpoints).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+CHAIN_SPACING_M = 1.8
+SAMPLE_AT = (0.2, 0.8)  # of the run's ticks: the window bytes and CPU are counted over
+RUN_TIMEOUT_S = 1800.0
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+class BenchError(RuntimeError):
+    """The benchmark could not run (a namespace, an agent); the message says which."""
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    done = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30, check=False)
+    if check and done.returncode != 0:
+        raise BenchError(f"ip {' '.join(args)}: {done.stderr.strip()}")
+    return done
+
+
+def why_not() -> str | None:
+    """Why namespaces cannot be made here (None: they can)."""
+    if shutil.which("ip") is None:
+        return "no ip command (iproute2)"
+    if os.geteuid() != 0:
+        return "making network namespaces needs root"
+    return None
+
+
+def chain_scenario(robots: int) -> str:
+    """A leader and ``robots - 1`` followers in a chain, each the next one's parent, 1.8 m apart: the
+    shipped ``chain8.toml`` with its followers replaced."""
+    text = (ROOT / "runtime" / "scenarios" / "chain8.toml").read_text()
+    head = text[:text.index("[[followers]]")].replace('name = "chain8"', f'name = "chain{robots}"')
+    followers = "".join(
+        f"[[followers]]\nparent = {k - 1}\nslot_m = [{-CHAIN_SPACING_M * k:.3f}, 0.0]\n"
+        f"initial_pose = [29.900, {0.05 - CHAIN_SPACING_M * k:.3f}, 1.5707963]\n" for k in range(1, robots))
+    return head + followers
+
+
+@dataclass(frozen=True)
+class Fleet:
+    name: str
+    scenario_text: str | None  # None: the embedded default
+    split: tuple[list[int], list[int]]
+
+
+FLEETS = {
+    "default": Fleet("default (1 + 4 robots)", None, ([0, 1, 2], [3, 4])),
+    "chain16": Fleet("chain16 (1 + 15 robots)", chain_scenario(16), (list(range(8)), list(range(8, 16)))),
+}
+
+
+class Namespaces:
+    """The namespaces (and the one veth pair) of one run, the processes started in them, and their removal."""
+
+    def __init__(self, tag: str) -> None:
+        pid = os.getpid()
+        self.tag = tag
+        self.made: list[str] = []
+        self.veths = (f"fb{pid % 100000}{tag}a", f"fb{pid % 100000}{tag}b")
+        subnet = 20 + (pid * 11 + len(tag)) % 200
+        self.addresses = (f"10.213.{subnet}.1", f"10.213.{subnet}.2")
+        self.started: list[subprocess.Popen[bytes]] = []
+
+    def name(self, which: str) -> str:
+        return f"fsilb-{os.getpid()}-{self.tag}{which}"
+
+    def add(self, which: str) -> str:
+        ns = self.name(which)
+        _ip("netns", "add", ns)
+        self.made.append(ns)
+        _ip("-n", ns, "link", "set", "lo", "up")
+        return ns
+
+    def link(self, a: str, b: str) -> None:
+        _ip("link", "add", self.veths[0], "type", "veth", "peer", "name", self.veths[1])
+        for ns, veth, address in zip((a, b), self.veths, self.addresses, strict=True):
+            _ip("link", "set", veth, "netns", ns)
+            _ip("-n", ns, "addr", "add", f"{address}/24", "dev", veth)
+            _ip("-n", ns, "link", "set", veth, "up")
+
+    def start(self, ns: str, argv: list[str], log: Path) -> subprocess.Popen[bytes]:
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+        with open(log, "wb") as sink:
+            child = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, *argv], stdout=sink,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT, env=env)
+        self.started.append(child)
+        return child
+
+    def pids(self, ns: str) -> list[int]:
+        listed = _ip("netns", "pids", ns, check=False)
+        return [int(p) for p in listed.stdout.split()] if listed.returncode == 0 else []
+
+    def remove(self) -> list[str]:
+        """Stop what we started (by pid), whatever still runs in our namespaces, delete them; what was left."""
+        left: list[str] = []
+        for child in self.started:
+            if child.poll() is None:
+                child.send_signal(signal.SIGTERM)
+        for child in self.started:
+            try:
+                child.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                left.append(f"pid {child.pid} ignored SIGTERM")
+                child.kill()
+                child.wait()
+        deadline = time.monotonic() + 10
+        while (pids := [p for ns in self.made for p in self.pids(ns)]) and time.monotonic() < deadline:
+            time.sleep(0.1)  # the agents' children end by their lifeline
+        for pid in pids:
+            left.append(f"pid {pid} still ran in a namespace")
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        for ns in self.made:
+            _ip("netns", "del", ns, check=False)
+        listed = _ip("netns", "list", check=False).stdout
+        left += [f"namespace {ns} is still there" for ns in self.made if re.search(rf"^{ns}\b", listed, re.M)]
+        return left
+
+
+@contextmanager
+def namespaces(tag: str) -> Iterator[Namespaces]:
+    made = Namespaces(tag)
+    try:
+        yield made
+    finally:
+        left = made.remove()
+        if left:
+            print("bench_multihost: left behind and removed: " + "; ".join(left), file=sys.stderr)
+
+
+def veth_bytes(ns: str, veth: str) -> tuple[int, int]:
+    """(tx, rx) bytes of ``veth`` in namespace ``ns``."""
+    stats = json.loads(_ip("-n", ns, "-s", "-j", "link", "show", veth).stdout)[0]["stats64"]
+    return int(stats["tx"]["bytes"]), int(stats["rx"]["bytes"])
+
+
+def ns_cpu_s(made: Namespaces, ns: str) -> float:
+    """CPU time [s] (user + system) of every process now in ``ns``."""
+    total = 0
+    for pid in made.pids(ns):
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # ended meanwhile
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15 of stat)
+    return total / _CLK_TCK
+
+
+def plant_tick(run_dir: Path) -> int:
+    """The tick of the last progress line of the plant whose run directory is ``run_dir`` (-1: none yet)."""
+    log = run_dir / "logs" / "plant.log"
+    ticks = re.findall(r"^PROGRESS (\d+) ", log.read_text(errors="replace"), re.M) if log.exists() else []
+    return int(ticks[-1]) if ticks else -1
+
+
+@dataclass
+class Sample:
+    ticks: dict[str, int]  # per namespace key: its plant's tick
+    cpu_s: dict[str, float]
+    veth: tuple[int, int] | None
+
+
+def _sample(made: Namespaces, dirs: dict[str, Path], veth_ns: str | None) -> Sample:
+    veth = veth_bytes(veth_ns, made.veths[0]) if veth_ns is not None else None
+    return Sample({k: plant_tick(d) for k, d in dirs.items()}, {k: ns_cpu_s(made, made.name(k)) for k in dirs},
+                  veth)
+
+
+def _watch(made: Namespaces, children: list[subprocess.Popen[bytes]], dirs: dict[str, Path], ticks: int,
+           veth_ns: str | None) -> list[Sample]:
+    """Until every child ends: a sample when the first plant's tick passes each of ``SAMPLE_AT``."""
+    samples: list[Sample] = []
+    lead = next(iter(dirs))
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    while any(c.poll() is None for c in children):
+        if time.monotonic() > deadline:
+            raise BenchError(f"the run took longer than {RUN_TIMEOUT_S:g} s")
+        if len(samples) < len(SAMPLE_AT) and plant_tick(dirs[lead]) >= SAMPLE_AT[len(samples)] * ticks:
+            samples.append(_sample(made, dirs, veth_ns))
+        time.sleep(0.02)
+    if len(samples) < len(SAMPLE_AT):
+        raise BenchError(f"the run ended before it reached {SAMPLE_AT[len(samples)]:.0%} of its ticks")
+    return samples
+
+
+def run_split(fleet: Fleet, duration_s: float, work: Path) -> dict[str, float]:
+    """The fleet over two hosts: bytes per tick between them, CPU per tick on each."""
+    deployment = work / "deploy.toml"
+    scenario_line = ""
+    if fleet.scenario_text is not None:
+        (work / "fleet.toml").write_text(fleet.scenario_text)
+        scenario_line = 'scenario = "fleet.toml"\n'
+    with namespaces("s") as made:
+        ns_a, ns_b = made.add("a"), made.add("b")
+        made.link(ns_a, ns_b)
+        a_addr, b_addr = made.addresses
+        deployment.write_text(
+            f"{scenario_line}duration_s = {duration_s}\nport = 7447\n\n"
+            f'[[hosts]]\nname = "a"\naddress = "{a_addr}"\nrobots = {fleet.split[0]}\ncoordinator = true\n\n'
+            f'[[hosts]]\nname = "b"\naddress = "{b_addr}"\nrobots = {fleet.split[1]}\n')
+        before = veth_bytes(ns_a, made.veths[0])
+        agents = [made.start(ns, ["-m", "hil.cli", "host", "--deployment", str(deployment), "--name", host,
+                                  "--out", str(work / host), "--quiet", "--no-plots"], work / f"{host}.log")
+                  for host, ns in (("b", ns_b), ("a", ns_a))]
+        dirs = {"a": work / "a" / "hosts" / "a", "b": work / "b"}
+        samples = _watch(made, agents, dirs, round(duration_s * 500), ns_a)
+        after = veth_bytes(ns_a, made.veths[0])
+        for host, agent in zip("ba", agents, strict=True):
+            if agent.returncode != 0:
+                raise BenchError(f"host {host}'s agent exited {agent.returncode}; see {work / (host + '.log')}")
+    first, last = samples
+    assert first.veth is not None and last.veth is not None
+    window = last.ticks["a"] - first.ticks["a"]
+    ticks = _ticks_of(work / "a" / "truth.csv")
+    return {"window_ticks": window, "ticks": ticks,
+            "a_to_b_per_tick": (last.veth[0] - first.veth[0]) / window,
+            "b_to_a_per_tick": (last.veth[1] - first.veth[1]) / window,
+            "whole_run_bytes": float(after[0] - before[0] + after[1] - before[1]),
+            **{f"cpu_{h}_per_tick": (last.cpu_s[h] - first.cpu_s[h]) / (last.ticks[h] - first.ticks[h])
+               for h in "ab"}}
+
+
+def run_single(fleet: Fleet, duration_s: float, work: Path) -> dict[str, float]:
+    """The same fleet on one host (its own namespace, loopback only): CPU per tick."""
+    argv = ["-m", "hil.cli", "run", "--mode", "lockstep", "--duration", str(duration_s), "--out", str(work / "one"),
+            "--quiet", "--no-plots"]
+    if fleet.scenario_text is not None:
+        (work / "fleet.toml").write_text(fleet.scenario_text)
+        argv += ["--scenario", str(work / "fleet.toml")]
+    with namespaces("o") as made:
+        ns = made.add("o")
+        run = made.start(ns, argv, work / "one.log")
+        first, last = _watch(made, [run], {"o": work / "one"}, round(duration_s * 500), None)
+        if run.returncode != 0:
+            raise BenchError(f"the single-host run exited {run.returncode}; see {work / 'one.log'}")
+    return {"cpu_per_tick": (last.cpu_s["o"] - first.cpu_s["o"]) / (last.ticks["o"] - first.ticks["o"])}
+
+
+def _ticks_of(truth: Path) -> int:
+    with open(truth) as f:
+        return sum(1 for _ in f) - 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tools.bench_multihost", description=__doc__.split("\n")[0])
+    parser.add_argument("--fleet", choices=[*FLEETS, "both"], default="default")
+    parser.add_argument("--duration", type=float, default=4.0, metavar="S", help="simulated seconds per run")
+    parser.add_argument("--keep", metavar="DIR", help="keep the run directories in DIR")
+    args = parser.parse_args(argv)
+    reason = why_not()
+    if reason is not None:
+        print(f"bench_multihost: cannot run here: {reason}", file=sys.stderr)
+        return 2
+    if not 0.5 <= args.duration <= 600:
+        parser.error("--duration must be in [0.5, 600] s")
+    load = os.getloadavg()
+    print(f"bench_multihost: lockstep, {args.duration:g} s simulated per run, {os.cpu_count()} CPUs, load average "
+          f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; window {SAMPLE_AT[0]:.0%}..{SAMPLE_AT[1]:.0%} of the ticks",
+          flush=True)
+    for key in (FLEETS if args.fleet == "both" else [args.fleet]):
+        fleet = FLEETS[key]
+        base = Path(args.keep) / key if args.keep else None
+        with tempfile.TemporaryDirectory(prefix="bench-multihost-") as tmp:
+            work = base or Path(tmp)
+            (work / "split").mkdir(parents=True, exist_ok=True)
+            (work / "single").mkdir(parents=True, exist_ok=True)
+            try:
+                split = run_split(fleet, args.duration, work / "split")
+                single = run_single(fleet, args.duration, work / "single")
+            except BenchError as exc:
+                print(f"bench_multihost: {fleet.name}: {exc}", file=sys.stderr)
+                return 1
+        a, b = fleet.split
+        cross = split["a_to_b_per_tick"] + split["b_to_a_per_tick"]
+        cpu_sum = split["cpu_a_per_tick"] + split["cpu_b_per_tick"]
+        print(f"{fleet.name}, split {len(a)}/{len(b)}:\n"
+              f"  between the hosts: {cross:.0f} B/tick ({split['a_to_b_per_tick']:.0f} a->b, "
+              f"{split['b_to_a_per_tick']:.0f} b->a; over {split['window_ticks']} ticks), "
+              f"{split['whole_run_bytes'] / 1e3:.0f} kB over the whole run ({split['ticks']} ticks, start-up and "
+              "collection included)\n"
+              f"  CPU per tick: host a {split['cpu_a_per_tick'] * 1e3:.2f} ms, host b "
+              f"{split['cpu_b_per_tick'] * 1e3:.2f} ms (sum {cpu_sum * 1e3:.2f} ms); "
+              f"one host {single['cpu_per_tick'] * 1e3:.2f} ms", flush=True)
+    load = os.getloadavg()
+    print(f"bench_multihost: load average at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
