@@ -5,7 +5,10 @@ Each host runs an agent (this module) that
 1. opens the host's Zenoh router: on ``tcp/127.0.0.1:PORT`` (a free port) for its own processes, on
    ``tcp/ADDRESS:PORT`` of the deployment for the other hosts' routers, connected to the routers of
    the hosts listed before it in the deployment (one link per pair; zenoh retries until the other
-   listens); multicast scouting and gossip off, so it talks to exactly those endpoints;
+   listens); multicast scouting and gossip off, so it talks to exactly those endpoints; with the
+   deployment's ``lease_s`` (2 s), so that a cut link drops, with the robots behind it, before a
+   firmware gives a silent neighbour up by itself, and a plant that waits past it
+   (:func:`host_command_timeout_s`);
 2. declares its presence (``protocols.fleet``: a liveliness token carrying the resolved scenario's
    digest) and waits for every host's, refusing to start if one runs another scenario;
 3. runs the rig for its robots only (``hil.launcher.run_rig`` with ``robots`` and this router): the CAN
