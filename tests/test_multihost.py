@@ -1,25 +1,21 @@
 """One fleet over two hosts (``formation-sil host``), each host a network namespace the test makes.
 
-Each test makes two namespaces (``fsil-<pid>-<n>a``, ``...b``) joined by a veth pair with addresses in
-10.213.X.0/24, a subnet that exists only inside them, ``lo`` up in each; runs one agent per namespace
-(``ip netns exec NS env ... python -m hil.cli host``); and removes everything in its finalizer, also
-when it fails: the agents it started (by pid), whatever else still runs inside the namespaces (their
-descendants, by pid, from ``ip netns pids``), then the namespaces (which takes their veth ends with
-them). Nothing listens or sends outside them: the routers listen on the namespaces' loopback and
-veth addresses only, with multicast scouting off.
+Each test makes two namespaces (``fsil-<pid>-<n>a``, ``...b``) joined by a veth pair with addresses
+in 10.213.X.0/24, a subnet that exists only inside them, ``lo`` up in each (``tools.netns``, which
+the benchmark uses too); runs one agent per namespace (``ip netns exec NS python -m hil.cli host``);
+and removes everything in its finalizer, also when it fails: the agents it started (by pid),
+whatever else still runs inside the namespaces (their descendants, by pid, from ``ip netns pids``),
+then the namespaces (which takes their veth ends with them). Nothing listens or sends outside them:
+the routers listen on the namespaces' loopback and veth addresses only, with multicast scouting off.
 """
 
 from __future__ import annotations
 
 import itertools
-import os
-import shutil
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,122 +25,36 @@ from hil.inprocess import run_inprocess
 from hil.metrics import TruthView
 from runtime.scenario import load_scenario
 from runtime.truth_csv import read_truth_csv
+from tools.netns import Namespaces, ip, why_not
 
-ROOT = Path(__file__).resolve().parent.parent
 _COUNTER = itertools.count()
 
 
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
-
-
-def _netns_usable() -> str | None:
-    """Why namespaces cannot be made here (None: they can)."""
-    if shutil.which("ip") is None:
-        return "no ip command (iproute2)"
-    if os.geteuid() != 0:
-        return "making network namespaces needs root"
-    probe = f"fsil-{os.getpid()}-probe"
-    made = _ip("netns", "add", probe, check=False)
-    if made.returncode != 0:
-        return f"ip netns add failed: {made.stderr.strip()}"
-    _ip("netns", "del", probe, check=False)
-    return None
-
-
-_WHY_NOT = _netns_usable()
+_WHY_NOT = why_not()
 pytestmark = pytest.mark.skipif(_WHY_NOT is not None, reason=f"no network namespaces: {_WHY_NOT}")
 
 
-@dataclass
-class TwoHosts:
-    """Two namespaces joined by a veth pair, and the agents the test starts in them."""
-
-    names: tuple[str, str]
-    veths: tuple[str, str]
-    addresses: tuple[str, str]
-    agents: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
-
-    def start(self, host: str, ns: str, deployment: Path, out: Path, log: Path) -> subprocess.Popen[bytes]:
-        # This environment, as a host's would be (OPENBLAS_CORETYPE among it: without it OpenBLAS picked
-        # other kernels in the namespaces than in this process, and the truth differed in the last bits).
-        env = [f"PYTHONPATH={ROOT}", "FORMATION_SIL_PURE_PYTHON=1", "PYTHONUNBUFFERED=1"]
-        with open(log, "wb") as sink:
-            agent = subprocess.Popen(
-                ["ip", "netns", "exec", ns, "env", *env, sys.executable, "-m", "hil.cli", "host",
-                 "--deployment", str(deployment), "--name", host, "--out", str(out), "--quiet", "--no-plots"],
-                stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT)
-        self.agents[host] = agent  # ip and env exec: this pid becomes the agent's python
-        return agent
-
-    def pids_inside(self) -> list[int]:
-        pids: list[int] = []
-        for ns in self.names:
-            listed = _ip("netns", "pids", ns, check=False)
-            pids += [int(p) for p in listed.stdout.split()] if listed.returncode == 0 else []
-        return pids
-
-
-def _make() -> TwoHosts:
-    """Names unique to this test process and test (namespaces, veth ends of at most 15 characters)."""
-    pid, n = os.getpid(), next(_COUNTER)
-    subnet = 20 + (pid * 7 + n) % 200
-    tag = f"{pid % 100000}{n}"
-    return TwoHosts(names=(f"fsil-{pid}-{n}a", f"fsil-{pid}-{n}b"), veths=(f"fs{tag}a", f"fs{tag}b"),
-                    addresses=(f"10.213.{subnet}.1", f"10.213.{subnet}.2"))
-
-
-def _teardown(hosts: TwoHosts) -> list[str]:
-    """Stop what we started, remove the namespaces; what was left behind, for the test to fail on."""
-    problems: list[str] = []
-    for agent in hosts.agents.values():
-        if agent.poll() is None:
-            agent.send_signal(signal.SIGTERM)
-    for name, agent in hosts.agents.items():
-        try:
-            agent.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            problems.append(f"agent {name} (pid {agent.pid}) ignored SIGTERM")
-            agent.kill()
-            agent.wait()
-    deadline = time.monotonic() + 10
-    while (left := hosts.pids_inside()) and time.monotonic() < deadline:
-        time.sleep(0.1)  # the agents' children end by their lifeline once the agent is gone
-    for pid in left:
-        problems.append(f"pid {pid} still ran in a namespace after its agent ended")
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-    for ns in hosts.names:
-        _ip("netns", "del", ns, check=False)
-    listed = _ip("netns", "list", check=False).stdout
-    problems += [f"namespace {ns} is still there" for ns in hosts.names if ns in listed]
-    links = _ip("-o", "link", "show", check=False).stdout
-    problems += [f"veth {v} is still there" for v in hosts.veths if f" {v}@" in links or f" {v}:" in links]
-    return problems
-
-
 @pytest.fixture
-def two_hosts() -> Iterator[TwoHosts]:
-    hosts = _make()
-    problems: list[str] = []
+def two_hosts() -> Iterator[Namespaces]:
+    """Namespaces a and b joined by the veth pair; everything removed afterwards, also on failure, and
+    the test fails if anything was left behind."""
+    hosts = Namespaces(str(next(_COUNTER)))
     try:
-        for ns in hosts.names:
-            _ip("netns", "add", ns)
-        _ip("link", "add", hosts.veths[0], "type", "veth", "peer", "name", hosts.veths[1])
-        for ns, veth, address in zip(hosts.names, hosts.veths, hosts.addresses, strict=True):
-            _ip("link", "set", veth, "netns", ns)
-            _ip("-n", ns, "addr", "add", f"{address}/24", "dev", veth)
-            _ip("-n", ns, "link", "set", veth, "up")
-            _ip("-n", ns, "link", "set", "lo", "up")
+        hosts.link(hosts.add("a"), hosts.add("b"))
         yield hosts
     finally:
-        problems = _teardown(hosts)
+        problems = hosts.remove()
     assert not problems, problems
 
 
-def _deployment(tmp_path: Path, hosts: TwoHosts, robots: tuple[list[int], list[int]], duration_s: float) -> Path:
+def _start_agent(hosts: Namespaces, host: str, deployment: Path, out: Path, log: Path) -> subprocess.Popen[bytes]:
+    """Host ``host``'s agent (``a`` or ``b``) in its namespace."""
+    return hosts.start(hosts.name(host), ["-m", "hil.cli", "host", "--deployment", str(deployment), "--name", host,
+                                          "--out", str(out), "--quiet", "--no-plots"], log,
+                       env={"FORMATION_SIL_PURE_PYTHON": "1"})
+
+
+def _deployment(tmp_path: Path, hosts: Namespaces, robots: tuple[list[int], list[int]], duration_s: float) -> Path:
     path = tmp_path / "deployment.toml"
     path.write_text(
         f"duration_s = {duration_s}\nport = 7447\n\n"
@@ -154,10 +64,10 @@ def _deployment(tmp_path: Path, hosts: TwoHosts, robots: tuple[list[int], list[i
 
 
 def test_the_default_fleet_split_over_two_hosts_gives_the_in_process_truth_bit_for_bit(
-        two_hosts: TwoHosts, tmp_path: Path) -> None:
+        two_hosts: Namespaces, tmp_path: Path) -> None:
     deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), 1.0)
-    b = two_hosts.start("b", two_hosts.names[1], deployment, tmp_path / "b", tmp_path / "b.log")
-    a = two_hosts.start("a", two_hosts.names[0], deployment, tmp_path / "a", tmp_path / "a.log")
+    b = _start_agent(two_hosts, "b", deployment, tmp_path / "b", tmp_path / "b.log")
+    a = _start_agent(two_hosts, "a", deployment, tmp_path / "a", tmp_path / "a.log")
     codes = {name: agent.wait(timeout=300) for name, agent in (("a", a), ("b", b))}
     logs = {name: (tmp_path / f"{name}.log").read_text(errors="replace") for name in "ab"}
     assert codes == {"a": 0, "b": 0}, logs
@@ -211,12 +121,12 @@ def _kept_i_and_ii(part: np.ndarray, robots: tuple[int, ...]) -> tuple[bool, boo
 
 
 def test_a_cut_link_is_seen_by_the_lease_and_each_host_runs_its_robots_to_the_end_naming_the_other(
-        two_hosts: TwoHosts, tmp_path: Path) -> None:
+        two_hosts: Namespaces, tmp_path: Path) -> None:
     deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), 3.0)
-    b = two_hosts.start("b", two_hosts.names[1], deployment, tmp_path / "b", tmp_path / "b.log")
-    a = two_hosts.start("a", two_hosts.names[0], deployment, tmp_path / "a", tmp_path / "a.log")
+    b = _start_agent(two_hosts, "b", deployment, tmp_path / "b", tmp_path / "b.log")
+    a = _start_agent(two_hosts, "a", deployment, tmp_path / "a", tmp_path / "a.log")
     _wait_for(lambda: _plant_past(tmp_path / "b", 0.2), 120, "host b's plant past 0.2 s")
-    _ip("-n", two_hosts.names[0], "link", "set", two_hosts.veths[0], "down")  # the cable out of host a
+    ip("-n", two_hosts.names[0], "link", "set", two_hosts.veths[0], "down")  # the cable out of host a
     codes = {"a": a.wait(timeout=120), "b": b.wait(timeout=120)}
     logs = {name: (tmp_path / f"{name}.log").read_text(errors="replace") for name in "ab"}
     assert codes == {"a": 3, "b": 3}, logs
@@ -241,14 +151,14 @@ def test_a_cut_link_is_seen_by_the_lease_and_each_host_runs_its_robots_to_the_en
 
 
 def test_a_killed_agent_ends_the_run_on_the_other_host_naming_it_and_leaves_nothing_running(
-        two_hosts: TwoHosts, tmp_path: Path) -> None:
+        two_hosts: Namespaces, tmp_path: Path) -> None:
     deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), 3.0)
-    b = two_hosts.start("b", two_hosts.names[1], deployment, tmp_path / "b", tmp_path / "b.log")
-    a = two_hosts.start("a", two_hosts.names[0], deployment, tmp_path / "a", tmp_path / "a.log")
+    b = _start_agent(two_hosts, "b", deployment, tmp_path / "b", tmp_path / "b.log")
+    a = _start_agent(two_hosts, "a", deployment, tmp_path / "a", tmp_path / "a.log")
     _wait_for(lambda: _plant_past(tmp_path / "b", 0.2), 120, "host b's plant past 0.2 s")
     b.send_signal(signal.SIGKILL)  # the agent outright: no handler runs; its children follow their lifeline
     assert b.wait(timeout=30) == -signal.SIGKILL
-    _wait_for(lambda: not _ip("netns", "pids", two_hosts.names[1]).stdout.split(), 20,
+    _wait_for(lambda: not two_hosts.pids(two_hosts.names[1]), 20,
               "every process of host b gone")
     code = a.wait(timeout=120)
     log = (tmp_path / "a.log").read_text(errors="replace")

@@ -27,18 +27,15 @@ import argparse
 import json
 import os
 import re
-import shutil
-import signal
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from tools.netns import ROOT, Namespaces, NetnsError, ip, namespaces, why_not
+
 CHAIN_SPACING_M = 1.8
 SAMPLE_AT = (0.2, 0.8)  # of the run's ticks: the window bytes and CPU are counted over
 RUN_TIMEOUT_S = 1800.0
@@ -47,22 +44,6 @@ _CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 class BenchError(RuntimeError):
     """The benchmark could not run (a namespace, an agent); the message says which."""
-
-
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    done = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30, check=False)
-    if check and done.returncode != 0:
-        raise BenchError(f"ip {' '.join(args)}: {done.stderr.strip()}")
-    return done
-
-
-def why_not() -> str | None:
-    """Why namespaces cannot be made here (None: they can)."""
-    if shutil.which("ip") is None:
-        return "no ip command (iproute2)"
-    if os.geteuid() != 0:
-        return "making network namespaces needs root"
-    return None
 
 
 def chain_scenario(robots: int) -> str:
@@ -89,90 +70,9 @@ FLEETS = {
 }
 
 
-class Namespaces:
-    """The namespaces (and the one veth pair) of one run, the processes started in them, and their removal."""
-
-    def __init__(self, tag: str) -> None:
-        pid = os.getpid()
-        self.tag = tag
-        self.made: list[str] = []
-        self.veths = (f"fb{pid % 100000}{tag}a", f"fb{pid % 100000}{tag}b")
-        subnet = 20 + (pid * 11 + len(tag)) % 200
-        self.addresses = (f"10.213.{subnet}.1", f"10.213.{subnet}.2")
-        self.started: list[subprocess.Popen[bytes]] = []
-
-    def name(self, which: str) -> str:
-        return f"fsilb-{os.getpid()}-{self.tag}{which}"
-
-    def add(self, which: str) -> str:
-        ns = self.name(which)
-        _ip("netns", "add", ns)
-        self.made.append(ns)
-        _ip("-n", ns, "link", "set", "lo", "up")
-        return ns
-
-    def link(self, a: str, b: str) -> None:
-        _ip("link", "add", self.veths[0], "type", "veth", "peer", "name", self.veths[1])
-        for ns, veth, address in zip((a, b), self.veths, self.addresses, strict=True):
-            _ip("link", "set", veth, "netns", ns)
-            _ip("-n", ns, "addr", "add", f"{address}/24", "dev", veth)
-            _ip("-n", ns, "link", "set", veth, "up")
-
-    def start(self, ns: str, argv: list[str], log: Path) -> subprocess.Popen[bytes]:
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-        with open(log, "wb") as sink:
-            child = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, *argv], stdout=sink,
-                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT, env=env)
-        self.started.append(child)
-        return child
-
-    def pids(self, ns: str) -> list[int]:
-        listed = _ip("netns", "pids", ns, check=False)
-        return [int(p) for p in listed.stdout.split()] if listed.returncode == 0 else []
-
-    def remove(self) -> list[str]:
-        """Stop what we started (by pid), whatever still runs in our namespaces, delete them; what was left."""
-        left: list[str] = []
-        for child in self.started:
-            if child.poll() is None:
-                child.send_signal(signal.SIGTERM)
-        for child in self.started:
-            try:
-                child.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                left.append(f"pid {child.pid} ignored SIGTERM")
-                child.kill()
-                child.wait()
-        deadline = time.monotonic() + 10
-        while (pids := [p for ns in self.made for p in self.pids(ns)]) and time.monotonic() < deadline:
-            time.sleep(0.1)  # the agents' children end by their lifeline
-        for pid in pids:
-            left.append(f"pid {pid} still ran in a namespace")
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        for ns in self.made:
-            _ip("netns", "del", ns, check=False)
-        listed = _ip("netns", "list", check=False).stdout
-        left += [f"namespace {ns} is still there" for ns in self.made if re.search(rf"^{ns}\b", listed, re.M)]
-        return left
-
-
-@contextmanager
-def namespaces(tag: str) -> Iterator[Namespaces]:
-    made = Namespaces(tag)
-    try:
-        yield made
-    finally:
-        left = made.remove()
-        if left:
-            print("bench_multihost: left behind and removed: " + "; ".join(left), file=sys.stderr)
-
-
 def veth_bytes(ns: str, veth: str) -> tuple[int, int]:
     """(tx, rx) bytes of ``veth`` in namespace ``ns``."""
-    stats = json.loads(_ip("-n", ns, "-s", "-j", "link", "show", veth).stdout)[0]["stats64"]
+    stats = json.loads(ip("-n", ns, "-s", "-j", "link", "show", veth).stdout)[0]["stats64"]
     return int(stats["tx"]["bytes"]), int(stats["rx"]["bytes"])
 
 
@@ -309,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 split = run_split(fleet, args.duration, work / "split")
                 single = run_single(fleet, args.duration, work / "single")
-            except BenchError as exc:
+            except (BenchError, NetnsError) as exc:
                 print(f"bench_multihost: {fleet.name}: {exc}", file=sys.stderr)
                 return 1
         a, b = fleet.split
