@@ -1,4 +1,4 @@
-"""Exact-step integration of a fleet's wheel and motor dynamics, vectorised over robots.
+"""Exact-step integration of a fleet's wheel and motor dynamics, robot by robot in one go.
 
 Per robot the wheel state ``z = [phi_r, phi_l, v_r, v_l, i_r, i_l]``
 (wheel angles [rad], wheel velocities [rad/s], currents [A]) obeys
@@ -10,6 +10,10 @@ PWM does) the linear part is stepped exactly with ``Phi = exp(F T)`` and
 ``Gamma = int_0^T exp(F s) ds`` (computed once per robot); ``g`` is taken
 at the step's midpoint by one predictor-corrector pass. The pose follows
 from the wheel angle increments as an exact arc.
+
+A robot's step is computed from its own numbers only, in an order that does not depend on which
+robots are stepped with it (see ``FleetDynamics``): a plant of some of a fleet's robots (a host's)
+gives them bit for bit the states of the whole fleet's plant.
 """
 
 from __future__ import annotations
@@ -55,12 +59,17 @@ def zoh_matrices(f: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray
 
 
 class FleetDynamics:
-    """Vectorised exact-step model of ``n`` robots with fixed true parameters.
+    """Exact-step model of ``n`` robots with fixed true parameters, stepped robot by robot in one go.
 
-    The fleet's wheel states are stacked into one vector of ``6 n`` entries
-    and every per-robot matrix into one block-diagonal matrix, so a step is
-    a handful of dense products whatever the fleet size up to a few tens of
-    robots (the plant of a large fleet would shard robots over processes).
+    Every per-robot quantity is an array with the robot on its first axis: the states ``(n, 6)``, the
+    step's matrices ``(n, rows, columns)``. A step is a handful of numpy calls whatever ``n``, and each of them
+    computes a robot's numbers from that robot's entries only, in an order that does not depend on
+    ``n`` or on the robot's place: elementwise operations, and products summed over one robot's
+    matrix row by ``np.einsum`` (numpy's own loop over that row; without ``optimize`` it never calls
+    BLAS, which groups a row's sums by column position, so that a robot's rows of a fleet-wide
+    product round differently in a smaller matrix). So a plant of some of a fleet's robots gives
+    their states bit for bit as the whole fleet's plant does (``tests/test_plant.py``), and costs
+    its share of the robots.
 
     Parameters
     ----------
@@ -76,42 +85,31 @@ class FleetDynamics:
         self.period_s = float(period_s)
         self.count = n = len(params)
         size = WHEEL_STATE_SIZE
-        self._phi = np.zeros((size * n, size * n))
-        # Held inputs enter through Gamma: voltages via L^-1, wheel torques via M^-1.
-        self._gamma_voltage = np.zeros((size * n, 2 * n))
-        self._gamma_torque = np.zeros((size * n, 2 * n))
+        # Per robot, everything linear in (z, u, u_d, F_d) is [Phi | Gamma_u | -Gamma_u | -Gamma_F], the
+        # held inputs entering through Gamma: voltages via L^-1, wheel torques via M^-1.
+        linear = np.zeros((n, size, size + 6))
+        gamma_torque = np.zeros((n, size, 2))
         for k, p in enumerate(params):
             phi, gamma = zoh_matrices(_linear_part(p), self.period_s)
-            block = slice(size * k, size * (k + 1))
-            self._phi[block, block] = phi
-            self._gamma_voltage[block, 2 * k:2 * k + 2] = gamma[:, CUR] @ np.diag(1.0 / np.asarray(p.inductance_h))
-            self._gamma_torque[block, 2 * k:2 * k + 2] = gamma[:, VEL] @ np.linalg.inv(p.mass_matrix)
-        self._coriolis = np.array([p.coriolis_coefficient for p in params])
+            gamma_voltage = gamma[:, CUR] @ np.diag(1.0 / np.asarray(p.inductance_h))
+            gamma_torque[k] = gamma[:, VEL] @ np.linalg.inv(p.mass_matrix)
+            linear[k] = np.hstack([phi, gamma_voltage, -gamma_voltage, -gamma_torque[k]])
         self._half_r = np.array([0.5 * p.wheel_radius_m for p in params])
         self._yaw_per_wheel = np.array([0.5 * p.wheel_radius_m / p.half_axle_m for p in params])
-        # The hot path (step) in few numpy calls, since each costs about a microsecond
-        # whatever its size: everything linear in (z, u, u_d, F_d) is one product ...
-        self._free = np.hstack([self._phi, self._gamma_voltage, -self._gamma_voltage, -self._gamma_torque])
-        # ... wheel velocities and angles are picked from the flat state by index ...
-        self._vel = np.array([size * k + i for k in range(n) for i in range(VEL.start, VEL.stop)])
-        self._angle = np.array([size * k + i for k in range(n) for i in range(PHI.start, PHI.stop)])
-        self._swap = np.arange(2 * n) ^ 1  # (v_r, v_l) -> (v_l, v_r) per robot
-        self._gamma_torque_vel = self._gamma_torque[self._vel]
-        # ... and the Coriolis torque (-w_c v_l, w_c v_r), w_c = c (r/2R) (v_r - v_l), is
-        # (S v) * v[swap] with S carrying the coefficient and the signs.
-        # Arc length and heading change from the wheel angle increments are one product too.
-        yaw_coef = self._coriolis * self._yaw_per_wheel
-        self._coriolis_rows = np.zeros((2 * n, 2 * n))
-        self._arc = np.zeros((2 * n, 2 * n))
-        for k in range(n):
-            self._coriolis_rows[2 * k, 2 * k:2 * k + 2] = (-yaw_coef[k], yaw_coef[k])
-            self._coriolis_rows[2 * k + 1, 2 * k:2 * k + 2] = (yaw_coef[k], -yaw_coef[k])
-            self._arc[k, 2 * k:2 * k + 2] = self._half_r[k]
-            self._arc[n + k, 2 * k:2 * k + 2] = (self._yaw_per_wheel[k], -self._yaw_per_wheel[k])
-
-    def _coriolis_torque(self, v: np.ndarray) -> np.ndarray:
-        """Coriolis part of ``-A(q') v`` [N m] for flat wheel velocities ``(v_r, v_l)`` per robot."""
-        return (self._coriolis_rows @ v) * v[self._swap]
+        # The Coriolis torque -A(q') v = w (-v_l, v_r), w = c (r/2R) (v_r - v_l), enters through Gamma_F:
+        # Gamma_F (-A v) = K (v_r - v_l) v, K = c (r/2R) [Gamma_F[:, right], -Gamma_F[:, left]] (6 x 2).
+        yaw_coef = np.array([p.coriolis_coefficient for p in params]) * self._yaw_per_wheel
+        self._coriolis = yaw_coef[:, None, None] * np.stack((gamma_torque[:, :, 1], -gamma_torque[:, :, 0]), axis=2)
+        # The hot path (step) in few numpy calls, since each costs about a microsecond whatever its
+        # size. The step's first product gives, from (z, u, u_d, F_d, (v_r - v_l) v) per robot, the
+        # free response (rows 0-5: the state after the step without the Coriolis torque) and the
+        # predictor's mid-step wheel speeds (rows 6-7: (v + v_free + K_v (v_r - v_l) v) / 2, all linear).
+        self._first = np.zeros((n, size + 2, size + 8))
+        self._first[:, :size, :size + 6] = linear
+        self._first[:, size:, :size + 6] = 0.5 * linear[:, VEL]
+        self._first[:, size:, VEL] += 0.5 * np.eye(2)
+        self._first[:, size:, size + 6:] = 0.5 * self._coriolis[:, VEL]
+        self._ones = np.ones(n)
 
     def step(
         self,
@@ -138,20 +136,24 @@ class FleetDynamics:
         -------
         (pose, z) after one period, new arrays.
         """
-        flat = z.ravel()
-        n = self.count
-        free = self._free @ np.concatenate((flat, voltage.ravel(), voltage_dist.ravel(), torque_dist.ravel()))
-        v0 = flat[self._vel]
-        v_predicted = free[self._vel] + self._gamma_torque_vel @ self._coriolis_torque(v0)
-        z_next = free + self._gamma_torque @ self._coriolis_torque(0.5 * (v0 + v_predicted))
-        ds_dtheta = self._arc @ (z_next[self._angle] - flat[self._angle])
-        ds, dtheta = ds_dtheta[:n], ds_dtheta[n:]
+        # Each robot's row of inputs, contiguous whatever the layout of the arguments: einsum then
+        # sums every row in the same loop (its inner loop is picked by the strides).
+        v0 = z[:, VEL]
+        x = np.concatenate((z, voltage, voltage_dist, torque_dist, v0 * (v0[:, 0] - v0[:, 1])[:, None]), axis=1)
+        first = np.einsum("kij,kj->ki", self._first, x)  # (n, 8)
+        v_mid = first[:, WHEEL_STATE_SIZE:]
+        z_next = first[:, :WHEEL_STATE_SIZE] + np.einsum("kij,kj,k->ki", self._coriolis, v_mid,
+                                                         v_mid[:, 0] - v_mid[:, 1])
+        turn_right = z_next[:, 0] - x[:, 0]  # wheel angle increments [rad]
+        turn_left = z_next[:, 1] - x[:, 1]
+        ds = self._half_r * (turn_right + turn_left)
+        dtheta = self._yaw_per_wheel * (turn_right - turn_left)
         half = 0.5 * dtheta
         # Exact arc: chord = ds sin(half)/half (-> ds as half -> 0).
-        sinc = np.divide(np.sin(half), half, out=np.ones(n), where=half != 0.0)
+        chord = ds * np.divide(np.sin(half), half, out=self._ones.copy(), where=half != 0.0)
         heading = pose[:, 2] + half
         pose_next = np.empty_like(pose)
-        pose_next[:, 0] = pose[:, 0] + ds * sinc * np.cos(heading)
-        pose_next[:, 1] = pose[:, 1] + ds * sinc * np.sin(heading)
+        pose_next[:, 0] = pose[:, 0] + chord * np.cos(heading)
+        pose_next[:, 1] = pose[:, 1] + chord * np.sin(heading)
         pose_next[:, 2] = np.remainder(pose[:, 2] + dtheta + np.pi, 2.0 * np.pi) - np.pi
-        return pose_next, z_next.reshape(z.shape)
+        return pose_next, z_next

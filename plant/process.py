@@ -15,13 +15,11 @@ absolute deadlines of the monotonic clock, applying whatever command
 arrived last. Writes ``truth.csv`` and ``timing/plant.json``; prints
 ``PROGRESS <tick> <t_s>`` lines for the launcher.
 
-``--robots 0,1,2``: the plant of one host of a fleet spread over several (``hil.host``): the drivers,
-buses and ``truth.csv`` columns of those robots only, the others' being another host's. Its physics
-still steps the whole fleet's state (the others held at zero volts, their columns dropped): the
-fleet's dynamics are a few dense products over block-diagonal matrices, and a product over a
-smaller matrix rounds a robot's rows differently (BLAS groups the sums by column position), so
-only the fleet-wide layout gives a robot's columns bit for bit the single-host plant's
-(``tests/test_plant.py``); the per-robot work (drivers, frames, buses) is the subset's.
+``--robots 0,1,2``: the plant of one host of a fleet spread over several (``hil.host``): the physics,
+drivers, buses and ``truth.csv`` columns of those robots only, the others' being another host's. Each
+robot's physics is computed from its own numbers only, so a plant of some robots gives their
+columns of the single-host plant bit for bit (``plant.dynamics``, ``tests/test_plant.py``), at the
+cost of its share of the robots.
 """
 
 from __future__ import annotations
@@ -56,8 +54,8 @@ PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
 class PlantRig:
     """The plant with its drivers and buses: one tick's frame traffic, in either mode.
 
-    ``args.robots``: the robots whose drivers, buses and truth columns this plant has (default all);
-    the physics steps every robot of the fleet (see the module docstring). ``buses``: the bus of
+    ``args.robots``: the robots whose physics, drivers, buses and truth columns this plant has (default
+    all; see the module docstring). ``buses``: the bus of
     ``robots[i]`` at index i, opened by the caller (``plant.standalone``); by default the rig's, from
     ``args``. Per-robot lists (``drivers``, ``alive``, ``missing`` ..) follow ``robots``.
     """
@@ -72,7 +70,7 @@ class PlantRig:
         n = len(robots)
         if not all(0 <= k < self.n for k in robots):
             raise ValueError(f"robots {robots}: the scenario has robots 0..{self.n - 1}")
-        self.plant = build_plant(scenario)
+        self.plant = build_plant(scenario, robots)
         self.drivers = [profile.plant_drivers(codec) for _ in range(n)]
         quiet_socketcand_client_logs()
         self.buses = [open_bus(args.bus_config(k)) for k in robots] if buses is None else buses
@@ -89,8 +87,7 @@ class PlantRig:
         # columns of truth.csv: t, then each of our robots' nine (plant.simulator.truth_columns)
         self.columns = [0, *(1 + 9 * k + c for k in robots for c in range(9))]
         self.truth = np.empty((scenario.ticks, len(self.columns)))
-        self._row = np.empty(1 + 9 * self.n)
-        self.applied = np.zeros((self.n, 2))  # the fleet's: another host's robots at zero volts
+        self.applied = np.zeros((n, 2))  # our robots', in the order of robots
         self.alive = [True] * n
         self.missing = [0] * n
         self.latency = [LatencyStats() for _ in range(n)]
@@ -119,7 +116,7 @@ class PlantRig:
             driver = self.drivers[i]
             if self.driver_faults:
                 driver.set_over_current(self.driver_faults.over_current(k, tick))
-            frames = driver.tick_frames(tick, now_ns, counts[k], currents[k], speeds[k])
+            frames = driver.tick_frames(tick, now_ns, counts[i], currents[i], speeds[i])
             if faults is not None:
                 frames = faults[k].to_firmware(tick, frames)  # SYNC is exempt (runtime.faults)
             batch = [_msg(arb, data, extended(arb)) for arb, data in frames]
@@ -187,12 +184,9 @@ class PlantRig:
         """Apply the drivers' outputs, record the truth row of ``tick``, step to ``tick + 1``."""
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
-        for k, driver in zip(self.robots, self.drivers, strict=True):
-            self.applied[k] = driver.output(now_ns)
-        if len(self.robots) == self.n:
-            self.plant.truth_row(self.applied, out=self.truth[tick])
-        else:
-            self.truth[tick] = self.plant.truth_row(self.applied, out=self._row)[self.columns]
+        for i, driver in enumerate(self.drivers):
+            self.applied[i] = driver.output(now_ns)
+        self.plant.truth_row(self.applied, out=self.truth[tick])  # t, then our robots' columns
         self.plant.step(self.applied)
         self.physics.add(monotonic_ns() - t0 + self.physics_ns)
         self.done = tick + 1

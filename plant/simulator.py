@@ -45,10 +45,13 @@ def truth_columns(robot_count: int) -> list[str]:
 class PlantSimulator:
     """Fleet physics with zero-order-hold voltages, saturated at each robot's bus voltage.
 
+    Of a whole fleet, or of some of its robots (``runtime.fleet.build_plant``): each robot's numbers
+    are computed from its own only, so they do not depend on which robots are simulated together.
+
     Parameters
     ----------
     params : sequence of RobotParams
-        True parameters per robot (0 = leader).
+        True parameters per robot (0 = leader of a whole fleet).
     initial_poses : ndarray, shape (n, 3)
         ``[x_m, y_m, theta_rad]``; robots start at rest with zero current.
     disturbances : FleetDisturbances

@@ -6,6 +6,7 @@ lockstep, real time) builds the same plant and the same firmware.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -27,15 +28,27 @@ def true_params(scenario: Scenario) -> list[RobotParams]:
     return [draw_params(scenario.nominal, scenario.parameter_spread, rng) for _ in range(scenario.robot_count)]
 
 
-def build_plant(scenario: Scenario) -> PlantSimulator:
+def build_plant(scenario: Scenario, robots: Sequence[int] | None = None) -> PlantSimulator:
     """The plant of a scenario: true parameters, disturbances and sensor noise from its seed; its
-    position sensor resolves what the scenario's drivers report (encoder counts, a VESC's tachometer)."""
+    position sensor resolves what the scenario's drivers report (encoder counts, a VESC's tachometer).
+
+    ``robots``: the plant of these robots only (indices, in this order; a host's share of the fleet):
+    the same draws as the whole fleet's, each robot keeping its own, so its physics and sensors are
+    bit for bit the whole fleet's plant's for that robot (``plant.dynamics``), at the cost of its share.
+    """
+    n = scenario.robot_count
+    ours = list(range(n)) if robots is None else list(robots)
+    if not all(0 <= k < n for k in ours):
+        raise ValueError(f"robots {ours}: the scenario has robots 0..{n - 1}")
+    whole = ours == list(range(n))
     seeds = np.random.SeedSequence(scenario.seed).spawn(3)
-    disturbances = FleetDisturbances(scenario.robot_count, scenario.disturbance, scenario.duration_s,
-                                     np.random.default_rng(seeds[1]))
+    disturbances = FleetDisturbances(n, scenario.disturbance, scenario.duration_s, np.random.default_rng(seeds[1]))
     sensor = CurrentSensorModel(scenario.current_resolution_a, scenario.current_noise_a,
-                                np.random.default_rng(seeds[2]))
-    return PlantSimulator(true_params(scenario), np.array(scenario.initial_poses()), disturbances,
+                                np.random.default_rng(seeds[2]),
+                                robots=None if whole else ours, fleet_size=None if whole else n)
+    params = true_params(scenario)
+    return PlantSimulator([params[k] for k in ours], np.array(scenario.initial_poses())[ours],
+                          disturbances if whole else disturbances.of(ours),
                           EncoderModel(driver_profile(scenario).counts_per_wheel_rev), sensor,
                           scenario.period_ns * 1e-9)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -128,20 +129,78 @@ def test_current_noise_drawn_in_blocks_is_the_one_draw_per_measurement_sequence(
         assert np.array_equal(sensor.measure(x), expected), k
 
 
-def _plant_of(robots: tuple[int, ...] | None, tmp_path, run: str):  # noqa: ANN001, ANN202
+# Subsets of a fleet a host's plant may have: single robots, neighbours, every other one, out of order.
+SUBSETS = {
+    5: [(0,), (4,), (1, 3), (3, 1), (0, 2, 4), (1, 2, 3, 4)],
+    16: [(0,), (15,), (7, 8), tuple(range(8)), tuple(range(8, 16)), tuple(range(0, 16, 3)),
+         tuple(range(15, -1, -2)), tuple(range(1, 16))],
+}
+CHAIN16 = Path(__file__).parents[1] / "runtime" / "scenarios" / "chain16.toml"
+
+
+@pytest.mark.parametrize("n", sorted(SUBSETS))
+def test_a_robots_step_does_not_depend_on_the_robots_stepped_with_it(n: int) -> None:
+    """The root of a host's plant giving its robots' truth bit for bit: a robot's step is computed from
+    its own numbers only, in the same order whichever robots, and how many, are stepped with it."""
+    rng = np.random.default_rng(n)
+    params = [replace(draw_params(NOMINAL, 0.3, rng), com_offset_m=0.05) for _ in range(n)]  # Coriolis counts
+    whole = FleetDynamics(params, 0.002)
+    parts = {s: FleetDynamics([params[k] for k in s], 0.002) for s in SUBSETS[n]}
+    pose = np.column_stack([rng.uniform(-5, 5, n), rng.uniform(-5, 5, n), rng.uniform(-np.pi, np.pi, n)])
+    z = np.zeros((n, 6))
+    states = {s: (pose[list(s)], z[list(s)]) for s in parts}
+    start, held = pose.copy(), rng.uniform(-12.0, 12.0, (n, 2))
+    for step in range(300):
+        u = held + rng.normal(0.0, 1.0, (n, 2))
+        torque, vdist = rng.normal(0.0, 0.05, (n, 2)), rng.normal(0.0, 0.2, (n, 2))
+        u[0] = torque[0] = vdist[0] = 0.0  # robot 0 at rest: no turn, the exact arc's limit
+        pose, z = whole.step(pose, z, u, torque if step % 2 else 0.0 * torque, vdist)
+        for s, dyn in parts.items():
+            i = list(s)
+            states[s] = dyn.step(*states[s], u[i], torque[i] if step % 2 else 0.0 * torque[i], vdist[i])
+            assert np.array_equal(states[s][0], pose[i]) and np.array_equal(states[s][1], z[i]), (s, step)
+    turned = np.abs(np.remainder(pose[:, 2] - start[:, 2] + np.pi, 2 * np.pi) - np.pi)
+    assert np.abs(z[:, 2:4]).max() > 10.0 and turned.max() > 0.5  # the robots moved and turned
+
+
+def test_disturbances_and_current_noise_of_some_robots_are_the_whole_fleets_bit_for_bit() -> None:
+    bounds = DisturbanceBounds(0.05, 0.05, 0.2, 0.2, 3, 0.5)
+    whole = FleetDisturbances(16, bounds, 60.0, np.random.default_rng(1))
+    t = np.linspace(0.0, 60.0, 3001)
+    torque, voltage = whole.torque(t), whole.voltage(t)
+    fleet = CurrentSensorModel(0.001, 0.02, np.random.default_rng(11))
+    sensors = {s: CurrentSensorModel(0.001, 0.02, np.random.default_rng(11), robots=s, fleet_size=16)
+               for s in SUBSETS[16]}
+    for s in SUBSETS[16]:
+        part = whole.of(s)
+        assert np.array_equal(part.torque(t), torque[:, list(s)])
+        assert np.array_equal(part.voltage(t), voltage[:, list(s)])
+        assert np.array_equal(part.torque(1.5), torque[75, list(s)])
+    currents = np.linspace(-1.0, 1.0, 32).reshape(16, 2)
+    for k in range(CurrentSensorModel._NOISE_BLOCK // 32 + 3):  # across block boundaries
+        measured = fleet.measure(currents)
+        for s, sensor in sensors.items():
+            assert np.array_equal(sensor.measure(currents[list(s)]), measured[list(s)]), (s, k)
+    with pytest.raises(ValueError, match="currents of 2 robots for sensors of 1"):
+        sensors[(0,)].measure(currents[:2])
+
+
+def _plant_of(scenario_path: Path | None, robots: tuple[int, ...] | None, tmp_path: Path, run: str):  # noqa: ANN202
     import can
 
     from plant.process import PlantRig
     from runtime.rigargs import RigArgs
 
-    scenario = load_scenario().with_overrides(duration_s=0.4, seed=3)
-    (tmp_path / "scenario.toml").write_text(scenario.to_toml())
-    args = RigArgs(tmp_path / "scenario.toml", tmp_path, "lockstep", 1, "socketcand", 1, "vcan", robots=robots)
+    scenario = load_scenario(scenario_path).with_overrides(duration_s=0.2, seed=3)
+    (tmp_path / run).mkdir()
+    (tmp_path / run / "scenario.toml").write_text(scenario.to_toml())
+    args = RigArgs(tmp_path / run / "scenario.toml", tmp_path / run, "lockstep", 1, "socketcand", 1, "vcan",
+                   robots=robots)
     ids = list(range(scenario.robot_count)) if robots is None else list(robots)
     buses = [can.Bus(interface="virtual", channel=f"plant-subset-{run}-{k}") for k in ids]
     rig = PlantRig(args, buses=buses)
     for k, driver in zip(ids, rig.drivers, strict=True):  # each robot's drivers apply a voltage of its own
-        driver.output = lambda now_ns, k=k: (6.0 * math.sin(1e-9 * now_ns * (k + 1)), 4.0 - k)  # type: ignore[method-assign]
+        driver.output = lambda now_ns, k=k: (6.0 * math.sin(1e-8 * now_ns * (k + 1)), 4.0 - 0.5 * k)  # type: ignore[method-assign]
     for tick in range(scenario.ticks):
         rig.send_feedback(tick)  # draws the current-sensor noise as the rig does
         rig.integrate(tick)
@@ -149,20 +208,23 @@ def _plant_of(robots: tuple[int, ...] | None, tmp_path, run: str):  # noqa: ANN0
     return rig
 
 
-def test_a_plant_of_some_robots_gives_their_columns_of_the_whole_plant_bit_for_bit(tmp_path) -> None:  # noqa: ANN001
-    """A host's plant (``--robots``): its robots' truth columns are the single-host plant's, bit for bit,
-    whatever the other robots do (they belong to another host's plant)."""
-    (tmp_path / "all").mkdir()
-    (tmp_path / "some").mkdir()
-    whole = _plant_of(None, tmp_path / "all", "all")
-    some = _plant_of((1, 3), tmp_path / "some", "some")
-    assert some.columns == [0, *range(10, 19), *range(28, 37)]
-    assert np.array_equal(some.truth, whole.truth[:, some.columns])
-    assert some.truth[:, [16, 17]].any()  # our robots were driven (applied voltages recorded)
-    some.write(1.0, 1.0)
+@pytest.mark.parametrize("scenario_path", [None, CHAIN16], ids=["default", "chain16"])
+def test_a_plant_of_some_robots_gives_their_columns_of_the_whole_plant_bit_for_bit(
+        scenario_path: Path | None, tmp_path: Path) -> None:
+    """A host's plant (``--robots``) steps only its robots, and their truth columns are the single-host
+    plant's, bit for bit, whatever the other robots do (they belong to another host's plant)."""
     from hil.rundir import read_truth_csv
     from plant.simulator import truth_columns
 
-    columns, truth = read_truth_csv(tmp_path / "some" / "truth.csv", robots=(1, 3))
-    assert columns == [truth_columns(5)[c] for c in some.columns] and columns[1] == "x1"
+    whole = _plant_of(scenario_path, None, tmp_path, "all")
+    n = whole.n
+    assert whole.truth[:, 1:].any(axis=0).sum() > 8 * n  # every robot driven, moved, turned
+    for s in SUBSETS[n]:
+        some = _plant_of(scenario_path, s, tmp_path, "some" + "-".join(map(str, s)))
+        assert some.plant.count == len(s)  # the physics of ours only
+        assert some.columns == [0, *(1 + 9 * k + c for k in s for c in range(9))]
+        assert np.array_equal(some.truth, whole.truth[:, some.columns]), s
+    some.write(1.0, 1.0)
+    columns, truth = read_truth_csv(tmp_path / f"some{'-'.join(map(str, s))}" / "truth.csv", robots=s)
+    assert columns == [truth_columns(n)[c] for c in some.columns] and columns[1] == f"x{s[0]}"
     assert np.array_equal(truth, some.truth)

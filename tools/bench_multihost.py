@@ -3,7 +3,7 @@
     sudo python -m tools.bench_multihost [--fleet default|chain16|both] [--duration S]
 
 For each fleet (``default``: the embedded scenario, 1 + 4 robots, split 3/2; ``chain16``: 1 + 15
-robots in a chain, built here from ``runtime/scenarios/chain8.toml``, split 8/8) it
+robots in a chain, ``runtime/scenarios/chain16.toml``, split 8/8) it
 
 1. makes two network namespaces joined by a veth pair (10.213.X.1 and .2, addresses that exist only
    inside them; ``lo`` up in each) and runs ``formation-sil host`` in each (lockstep); and
@@ -36,7 +36,6 @@ from pathlib import Path
 
 from tools.netns import ROOT, Namespaces, NetnsError, ip, namespaces, why_not
 
-CHAIN_SPACING_M = 1.8
 SAMPLE_AT = (0.2, 0.8)  # of the run's ticks: the window bytes and CPU are counted over
 RUN_TIMEOUT_S = 1800.0
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -44,17 +43,6 @@ _CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 class BenchError(RuntimeError):
     """The benchmark could not run (a namespace, an agent); the message says which."""
-
-
-def chain_scenario(robots: int) -> str:
-    """A leader and ``robots - 1`` followers in a chain, each the next one's parent, 1.8 m apart: the
-    shipped ``chain8.toml`` with its followers replaced."""
-    text = (ROOT / "runtime" / "scenarios" / "chain8.toml").read_text()
-    head = text[:text.index("[[followers]]")].replace('name = "chain8"', f'name = "chain{robots}"')
-    followers = "".join(
-        f"[[followers]]\nparent = {k - 1}\nslot_m = [{-CHAIN_SPACING_M * k:.3f}, 0.0]\n"
-        f"initial_pose = [29.900, {0.05 - CHAIN_SPACING_M * k:.3f}, 1.5707963]\n" for k in range(1, robots))
-    return head + followers
 
 
 @dataclass(frozen=True)
@@ -66,7 +54,8 @@ class Fleet:
 
 FLEETS = {
     "default": Fleet("default (1 + 4 robots)", None, ([0, 1, 2], [3, 4])),
-    "chain16": Fleet("chain16 (1 + 15 robots)", chain_scenario(16), (list(range(8)), list(range(8, 16)))),
+    "chain16": Fleet("chain16 (1 + 15 robots)", (ROOT / "runtime" / "scenarios" / "chain16.toml").read_text(),
+                     (list(range(8)), list(range(8, 16)))),
 }
 
 
