@@ -1,17 +1,20 @@
-"""One fleet over two hosts (``formation-sil host``), each host a network namespace the test makes.
+"""One fleet over two or three hosts (``formation-sil host``), each host a network namespace the test makes.
 
 Each test makes two namespaces (``fsil-<pid>-<n>a``, ``...b``) joined by a veth pair with addresses
-in 10.213.X.0/24, a subnet that exists only inside them, ``lo`` up in each (``tools.netns``, which
-the benchmark uses too); runs one agent per namespace (``ip netns exec NS python -m hil.cli host``);
-and removes everything in its finalizer, also when it fails: the agents it started (by pid),
-whatever else still runs inside the namespaces (their descendants, by pid, from ``ip netns pids``),
-then the namespaces (which takes their veth ends with them). Nothing listens or sends outside them:
-the routers listen on the namespaces' loopback and veth addresses only, with multicast scouting off.
+in 10.213.X.0/24, a subnet that exists only inside them, or three (``a``, ``b``, ``c``) on a bridge
+in a fourth (``...sw``, a veth pair to each host, addresses in 10.213.Y.0/24), ``lo`` up in each
+(``tools.netns``, which the benchmark uses too); runs one agent per host namespace (``ip netns exec
+NS python -m hil.cli host``); and removes everything in its finalizer, also when it fails: the
+agents it started (by pid), whatever else still runs inside the namespaces (their descendants, by
+pid, from ``ip netns pids``), then the namespaces (which take their veth ends and the bridge with
+them). Nothing listens or sends outside them: the routers listen on the namespaces' loopback and
+veth addresses only, with multicast scouting off.
 """
 
 from __future__ import annotations
 
 import itertools
+import shutil
 import signal
 import subprocess
 import time
@@ -42,6 +45,19 @@ def two_hosts() -> Iterator[Namespaces]:
     try:
         hosts.link(hosts.add("a"), hosts.add("b"))
         yield hosts
+    finally:
+        problems = hosts.remove()
+    assert not problems, problems
+
+
+@pytest.fixture
+def three_hosts() -> Iterator[tuple[Namespaces, list[str]]]:
+    """Namespaces a, b and c on one bridge (in a namespace of its own), and their addresses; everything
+    removed afterwards, also on failure, and the test fails if anything was left behind."""
+    hosts = Namespaces(str(next(_COUNTER)))
+    try:
+        ends = hosts.switch([hosts.add(h) for h in "abc"])
+        yield hosts, [address for _veth, address in ends]
     finally:
         problems = hosts.remove()
     assert not problems, problems
@@ -88,6 +104,48 @@ def test_the_default_fleet_split_over_two_hosts_gives_the_in_process_truth_bit_f
                                                                                      for k in range(5)]
     assert not list((tmp_path / "b").glob("can/vcan[012].log"))
     assert (tmp_path / "a" / "summary.json").exists()
+
+
+CHAIN16 = Path(__file__).parents[1] / "runtime" / "scenarios" / "chain16.toml"
+THREE_WAY = {"a": list(range(6)), "b": list(range(6, 11)), "c": list(range(11, 16))}  # 6/5/5 of the chain
+
+
+def test_sixteen_robots_over_three_hosts_give_the_in_process_truth_bit_for_bit(
+        three_hosts: tuple[Namespaces, list[str]], tmp_path: Path) -> None:
+    """The chain of 1 + 15 robots (``tools.bench_multihost``'s chain16) split 6/5/5 over three hosts on
+    one Ethernet segment, each router linked to the two others: 1 s of lockstep, the coordinator's
+    merged truth equals in-process bit for bit, and each host's own part is its columns of it."""
+    hosts, addresses = three_hosts
+    duration_s = 1.0
+    shutil.copy(CHAIN16, tmp_path / "chain16.toml")
+    deployment = tmp_path / "deployment.toml"
+    deployment.write_text(f'scenario = "chain16.toml"\nduration_s = {duration_s}\nport = 7447\n' + "".join(
+        f'\n[[hosts]]\nname = "{name}"\naddress = "{address}"\nrobots = {robots}\n'
+        + ("coordinator = true\n" if name == "a" else "")
+        for (name, robots), address in zip(THREE_WAY.items(), addresses, strict=True)))
+    agents = {name: _start_agent(hosts, name, deployment, tmp_path / name, tmp_path / f"{name}.log")
+              for name in "cba"}
+    codes = {name: agent.wait(timeout=300) for name, agent in agents.items()}
+    logs = {name: (tmp_path / f"{name}.log").read_text(errors="replace") for name in "abc"}
+    assert codes == {"a": 0, "b": 0, "c": 0}, logs
+    assert all("hosts a, b, c linked" in log for log in logs.values()), logs
+
+    columns, fleet = read_truth_csv(tmp_path / "a" / "truth.csv")
+    reference = run_inprocess(load_scenario(CHAIN16).with_overrides(duration_s=duration_s), progress=False)
+    assert columns == reference.columns
+    assert fleet.shape == reference.truth.shape == (500, 1 + 9 * 16)
+    assert np.array_equal(fleet, reference.truth)  # bit for bit
+    for name in "bc":  # each host simulated only its robots: its truth has their columns of the fleet's
+        robots = tuple(THREE_WAY[name])
+        _, part = read_truth_csv(tmp_path / name / "truth.csv", robots=robots)
+        assert np.array_equal(part, reference.truth[:, [0, *(1 + 9 * k + c for k in robots for c in range(9))]])
+        assert (tmp_path / "a" / "hosts" / name / "truth.csv").read_bytes() == \
+            (tmp_path / name / "truth.csv").read_bytes()
+    assert sorted(p.name for p in (tmp_path / "a" / "can").glob("vcan*.log")) == sorted(
+        f"vcan{k}.log" for k in range(16))
+    assert sorted(p.name for p in (tmp_path / "a" / "timing").glob("robot*.json")) == sorted(
+        f"robot{k}.json" for k in range(16))
+    assert not hosts.pids_inside()
 
 
 def _wait_for(condition, timeout_s: float, what: str) -> None:  # noqa: ANN001
