@@ -158,7 +158,8 @@ def _cmd_host(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / (
         f"{scenario.name}-fleet-{spec.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     _prepare_out(out, args.force)
-    return main_host(deployment, spec.name, out, progress=not args.quiet, can=args.can, no_plots=args.no_plots)
+    return main_host(deployment, spec.name, out, progress=not args.quiet, can=args.can, no_plots=args.no_plots,
+                     mode=args.mode)
 
 
 def _seeded(scenario: Scenario, start: int, count: int, kinds: list[ControllerKind]) -> list[Scenario]:
@@ -286,12 +287,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--require-pass", action="store_true", help="exit 1 if an objective fails")
     run.set_defaults(func=_cmd_run)
 
-    host = sub.add_parser("host", help="one host of a fleet spread over several (lockstep): its Zenoh router, "
+    host = sub.add_parser("host", help="one host of a fleet spread over several: its Zenoh router, "
                           "its robots' plant and firmware; the coordinator writes the fleet's run directory")
     host.add_argument("--deployment", required=True, metavar="FILE",
                       help="the deployment: hosts, their addresses and robots (see README, \"A fleet on several "
                            "hosts\")")
     host.add_argument("--name", required=True, metavar="HOST", help="which host of the deployment this is")
+    host.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
+                      help="lockstep (deterministic, the default) or realtime (each host's plant on its own clock "
+                           "from one start instant on the wall clock: the hosts' clocks must be synchronised, NTP "
+                           "or PTP); the same on every host")
     host.add_argument("--can", choices=["auto", "medium", "socketcan"], default="auto",
                       help="this host's CAN buses: kernel vcanK of its robots if present (auto), the medium, or "
                            "socketcan")

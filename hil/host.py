@@ -17,13 +17,17 @@ Each host runs an agent (this module) that
    router. The fleet's start barrier is the rig's own: each firmware announces ready only once it
    sees every robot's presence, the host's plant sends SYNC(0) only once every robot of the fleet is
    ready, and from then on lockstep needs nothing more across hosts: a firmware waits, at each tick,
-   for the neighbour states it needs, wherever they come from;
+   for the neighbour states it needs, wherever they come from. In real time (``--mode realtime``)
+   each host's plant runs on its own clock from one start instant on the wall clock, which the
+   coordinator's plant announces (``runtime.fleet_start``), and records each tick's wall time;
 4. ends: the coordinator (``coordinator = true`` in the deployment) asks every other host for its
    result and its run directory over Zenoh (``protocols.fleet``'s queryables: the one port of the
    router is all that crosses the network) and writes one run directory: ``truth.csv`` merged by tick
    (the same columns, bit for bit, as a single-host run of the same scenario), every bus's candump log
    and every robot's timing and trace, the summary and report, and each host's own directory under
-   ``hosts/NAME/``; every other host serves its files until the coordinator has left.
+   ``hosts/NAME/``; every other host serves its files until the coordinator has left. In real time
+   ``timing/plant.json`` says how far each host's ticks were from the coordinator's on the wall
+   clock (:func:`tick_drift`).
 
 Zenoh security across hosts: none in this first step (see the README, "A fleet on several hosts"):
 the routers take any session, on loopback and on the host's address. Between real machines, use
@@ -73,6 +77,10 @@ _SERVED = ("truth.csv", "scenario.toml", "can", "timing", "trace", "logs", "mavl
 # per-robot entries of timing/plant.json, in the order of its "robots"
 _PLANT_PER_ROBOT = ("missing_commands", "watchdog_trips", "over_current_trips", "rejected_commands",
                     "sync_to_command_us")
+# per-host statistics of timing/plant.json ({count, mean_us, p50_us, p99_us, max_us}): the fleet's is the
+# worst host's, figure by figure (what the timing verdict checks in real time)
+_PLANT_PER_HOST_STATS = ("tick_lateness_us", "can_send_us", "physics_us", "command_wait_us")
+MODES = ("lockstep", "realtime")
 
 
 class FleetError(RuntimeError):
@@ -114,9 +122,10 @@ def host_command_timeout_s(lease_s: float) -> float:
     return COMMAND_TIMEOUT_S + min(1.25 * lease_s, NEIGHBOUR_WAIT_S)
 
 
-def scenario_digest(scenario: Scenario) -> str:
-    """The first 16 hex digits of the SHA-256 of the resolved scenario (what every host must agree on)."""
-    return hashlib.sha256(scenario.to_toml().encode()).hexdigest()[:16]
+def scenario_digest(scenario: Scenario, mode: str = "lockstep") -> str:
+    """The first 16 hex digits of the SHA-256 of the mode and the resolved scenario (what every host must
+    agree on)."""
+    return hashlib.sha256(f"mode = {mode!r}\n{scenario.to_toml()}".encode()).hexdigest()[:16]
 
 
 def merge_truth(parts: Sequence[tuple[Sequence[int], np.ndarray]], robot_count: int) -> tuple[list[str], np.ndarray]:
@@ -164,8 +173,85 @@ def merge_plant_timing(per_host: dict[str, dict[str, Any]], robot_count: int) ->
     merged["cpu_s"] = sum(float(p["cpu_s"]) for p in per_host.values())
     merged["late_ticks"] = sum(int(p.get("late_ticks", 0)) for p in per_host.values())
     merged["mode"] = next(iter(per_host.values())).get("mode")
+    for key in _PLANT_PER_HOST_STATS:
+        stats = [p[key] for p in per_host.values() if isinstance(p.get(key), dict)]
+        if stats:
+            merged[key] = {figure: _worst([st.get(figure) for st in stats])
+                           for figure in ("count", "mean_us", "p50_us", "p99_us", "max_us")}
     merged["hosts"] = per_host
     return merged
+
+
+def _worst(values: Sequence[Any]) -> float | None:
+    numbers = [float(v) for v in values if isinstance(v, int | float)]
+    return max(numbers) if numbers else None
+
+
+def tick_drift(stamps: dict[str, dict[str, Any]], reference: str) -> dict[str, Any]:
+    """How far each host's ticks were from ``reference``'s (the coordinator's), from each host's
+    ``timing/plant_ticks.json`` (``{"start_wall_ns", "period_ns", "stride", "wall_ns": [...]}``: the wall
+    time, CLOCK_REALTIME, at which its plant started every ``stride``-th tick).
+
+    Per host, over the ticks both stamped: the offset of its tick k's wall time from the reference's
+    tick k [us] (positive: later), as ``p50_us``, ``p99_us`` and ``max_us`` of its magnitude, its
+    signed ``mean_us``, ``first_us`` and ``last_us`` (the offset at the start and at the end: a trend
+    between them is the clocks' rates drifting apart), ``ticks_compared`` (stamped ticks that both
+    hosts ran); and for every host, the
+    reference included, ``behind_start_us``: how late its ticks were against the common grid
+    ``start + k * period`` (``p50_us``, ``p99_us``, ``max_us``). On one machine the clocks are the
+    same and what remains is each plant's wake-up lateness; between machines, the offset of their
+    synchronised wall clocks adds to it (NTP: tens of microseconds to milliseconds; PTP: below a
+    microsecond).
+
+    Raises
+    ------
+    FleetError
+        If the hosts' stamps do not share the start instant, period and stride (they did not start
+        together), or the reference has none.
+
+    >>> a = {"start_wall_ns": 10**9, "period_ns": 2_000_000, "stride": 1, "wall_ns": [1_000_050_000, 1_002_060_000]}
+    >>> b = {**a, "wall_ns": [1_000_080_000, 1_002_040_000]}
+    >>> d = tick_drift({"a": a, "b": b}, "a")
+    >>> d["hosts"]["b"]["first_us"], d["hosts"]["b"]["last_us"], d["hosts"]["b"]["max_us"]
+    (30.0, -20.0, 30.0)
+    >>> d["behind_start_us"]["a"]["max_us"]
+    60.0
+    """
+    if reference not in stamps:
+        raise FleetError(f"no tick stamps of the coordinator {reference} (timing/plant_ticks.json)")
+    ref = stamps[reference]
+    common = ("start_wall_ns", "period_ns", "stride")
+    for name, theirs in stamps.items():
+        if any(theirs.get(key) != ref.get(key) for key in common):
+            raise FleetError(f"host {name}'s tick stamps are not on the coordinator's grid: "
+                             + ", ".join(f"{key} {theirs.get(key)} against {ref.get(key)}" for key in common))
+    period, stride, start = int(ref["period_ns"]), int(ref["stride"]), int(ref["start_wall_ns"])
+    ref_ns = np.asarray(ref["wall_ns"], dtype=np.int64)
+    hosts: dict[str, Any] = {}
+    behind: dict[str, Any] = {}
+    for name, theirs in stamps.items():
+        wall = np.asarray(theirs["wall_ns"], dtype=np.int64)
+        grid = start + np.arange(len(wall), dtype=np.int64) * (stride * period)
+        behind[name] = _magnitudes_us(wall - grid)
+        if name == reference:
+            continue
+        n = min(len(wall), len(ref_ns))
+        offset = wall[:n] - ref_ns[:n]
+        hosts[name] = {"ticks_compared": int(n), **_magnitudes_us(offset),
+                       "mean_us": float(offset.mean()) / 1e3 if n else None,
+                       "first_us": float(offset[0]) / 1e3 if n else None,
+                       "last_us": float(offset[-1]) / 1e3 if n else None}
+    return {"clock": "CLOCK_REALTIME", "reference": reference, "stride": stride, "hosts": hosts,
+            "behind_start_us": behind}
+
+
+def _magnitudes_us(offset_ns: np.ndarray) -> dict[str, float | None]:
+    """``p50_us``, ``p99_us``, ``max_us`` of ``|offset_ns|`` [us]; None for no sample."""
+    if len(offset_ns) == 0:
+        return {"p50_us": None, "p99_us": None, "max_us": None}
+    magnitude = np.abs(offset_ns).astype(np.float64)
+    p50, p99 = np.percentile(magnitude, [50.0, 99.0])
+    return {"p50_us": float(p50) / 1e3, "p99_us": float(p99) / 1e3, "max_us": float(magnitude.max()) / 1e3}
 
 
 class HostPresence:
@@ -218,8 +304,8 @@ def _wait_for_hosts(presence: HostPresence, deployment: Deployment, digest: str,
         for name, theirs in presence.digests.items():
             if name in names and theirs != digest:
                 host = deployment.host(name)
-                raise FleetError(f"host {name} ({host.endpoint}) runs another scenario (digest {theirs}, ours "
-                                 f"{digest}): give every host the same scenario file and deployment")
+                raise FleetError(f"host {name} ({host.endpoint}) runs another scenario or mode (digest {theirs}, "
+                                 f"ours {digest}): give every host the same scenario file, deployment and --mode")
         missing = [n for n in names if n not in presence.digests]
         if not missing:
             return
@@ -329,10 +415,12 @@ def _collect(session: zenoh.Session, presence: HostPresence, deployment: Deploym
     return results
 
 
-def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path) -> RunRecord:
+def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path,
+                          mode: str = "lockstep") -> RunRecord:
     """From ``out/hosts/NAME/`` (each host's run directory), the fleet's: ``truth.csv`` merged by tick,
     ``can/`` (every bus's log; the buses' statistics merged), ``timing/`` (every robot's, the plant's
-    merged, ``hosts/NAME/plant.json``), ``trace/``, ``mavlink/NAME/``. Returns the run's record.
+    merged, ``hosts/NAME/plant.json``; in real time with the hosts' tick drift, :func:`tick_drift`),
+    ``trace/``, ``mavlink/NAME/``. Returns the run's record.
 
     Raises
     ------
@@ -340,6 +428,7 @@ def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path)
     """
     parts = []
     plants: dict[str, dict[str, Any]] = {}
+    stamps: dict[str, dict[str, Any]] = {}
     bus_stats: dict[str, Any] = {}
     for host in deployment.hosts:
         src = out / "hosts" / host.name
@@ -348,6 +437,9 @@ def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path)
         plant_file = src / "timing" / "plant.json"
         if plant_file.exists():
             plants[host.name] = json.loads(plant_file.read_text())
+        stamp_file = src / "timing" / "plant_ticks.json"
+        if stamp_file.exists():
+            stamps[host.name] = json.loads(stamp_file.read_text())
         for sub, dest in (("can", "can"), ("trace", "trace"), ("mavlink", f"mavlink/{host.name}")):
             for path in sorted((src / sub).glob("*")) if (src / sub).is_dir() else []:
                 if path.name == "bus_stats.json":
@@ -368,17 +460,24 @@ def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path)
     (out / "timing").mkdir(parents=True, exist_ok=True)
     if plants:
         merged = merge_plant_timing(plants, scenario.robot_count)
+        if mode == "realtime":
+            missing = [h.name for h in deployment.hosts if h.name not in stamps]
+            if missing:
+                raise FleetError(f"host(s) {', '.join(missing)} recorded no tick stamps (timing/plant_ticks.json)")
+            merged["drift"] = tick_drift(stamps, deployment.coordinator.name)
         (out / "timing" / "plant.json").write_text(json.dumps(merged, indent=2) + "\n")
     timing = collect_timing(out, scenario)
     timing["hosts"] = {h.name: {"address": h.address, "robots": list(h.robots)} for h in deployment.hosts}
     wall = float(timing["plant"]["wall_s"]) if isinstance(timing.get("plant"), dict) else 0.0
-    return RunRecord(scenario=scenario, mode="lockstep", truth=truth, columns=columns, wall_s=wall, timing=timing)
+    return RunRecord(scenario=scenario, mode=mode, truth=truth, columns=columns, wall_s=wall, timing=timing)
 
 
-def run_host(deployment: Deployment, name: str, out: Path, *, progress: bool = True, can: str = "auto",
-             hosts_timeout_s: float = HOSTS_TIMEOUT_S, collect_timeout_s: float = COLLECT_TIMEOUT_S) -> HostOutcome:
-    """Host ``name``'s part of a lockstep fleet run (see the module docstring). ``out``: this host's
-    run directory; on the coordinator the fleet's, with this host's own in ``out/hosts/NAME``.
+def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "lockstep", progress: bool = True,
+             can: str = "auto", hosts_timeout_s: float = HOSTS_TIMEOUT_S,
+             collect_timeout_s: float = COLLECT_TIMEOUT_S) -> HostOutcome:
+    """Host ``name``'s part of a fleet run in ``mode`` (``lockstep`` or ``realtime``; see the module
+    docstring). ``out``: this host's run directory; on the coordinator the fleet's, with this host's
+    own in ``out/hosts/NAME``.
 
     Raises
     ------
@@ -390,9 +489,11 @@ def run_host(deployment: Deployment, name: str, out: Path, *, progress: bool = T
     hil.launcher.RigError
         As ``run_rig``.
     """
+    if mode not in MODES:
+        raise DeploymentError(f"--mode must be lockstep or realtime, got {mode!r}")
     spec = deployment.host(name)
     scenario = fleet_scenario(deployment)
-    digest = scenario_digest(scenario)
+    digest = scenario_digest(scenario, mode)
     host_dir = out / "hosts" / name if spec.coordinator else out
     host_dir.mkdir(parents=True, exist_ok=True)
     others = deployment.connects_to(name)
@@ -410,9 +511,11 @@ def run_host(deployment: Deployment, name: str, out: Path, *, progress: bool = T
             watcher = threading.Thread(target=_watch_hosts, args=(presence, stop, deployment), daemon=True)
             watcher.start()
             try:
-                rig = run_rig(scenario, "lockstep", host_dir, progress=progress, can=can, robots=spec.robots,
+                rig = run_rig(scenario, mode, host_dir, progress=progress, can=can, robots=spec.robots,
                               router=router, zenoh_security=False,
-                              command_timeout_s=host_command_timeout_s(deployment.lease_s))
+                              command_timeout_s=host_command_timeout_s(deployment.lease_s),
+                              fleet_start=None if mode == "lockstep" else
+                              "announce" if spec.coordinator else "follow")
             finally:
                 stop.set()
                 watcher.join()
@@ -447,13 +550,13 @@ def run_host(deployment: Deployment, name: str, out: Path, *, progress: bool = T
 
 
 def main_host(deployment: Deployment, name: str, out: Path, *, progress: bool, can: str,
-              no_plots: bool) -> int:
+              no_plots: bool, mode: str = "lockstep") -> int:
     """``formation-sil host``: run, then on the coordinator write the fleet's run directory; the exit
     status (0, 3 a failure naming the host or process; 128 + signal)."""
     from hil.rundir import report_text, write_run_directory
 
     try:
-        outcome = run_host(deployment, name, out, progress=progress, can=can)
+        outcome = run_host(deployment, name, out, mode=mode, progress=progress, can=can)
     except (FleetError, RigError) as exc:
         print(f"formation-sil host {name}: {exc}", file=sys.stderr)
         return 3
@@ -464,7 +567,7 @@ def main_host(deployment: Deployment, name: str, out: Path, *, progress: bool, c
     spec = deployment.host(name)
     if spec.coordinator and outcome.failure is None:
         try:
-            record = write_fleet_directory(deployment, fleet_scenario(deployment), out)
+            record = write_fleet_directory(deployment, fleet_scenario(deployment), out, mode)
         except (FleetError, RunDirectoryError, DeploymentError) as exc:
             print(f"formation-sil host {name}: the hosts' results do not merge: {exc}", file=sys.stderr)
             return 3

@@ -237,7 +237,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             on_started: Callable[[RigPorts], None] | None = None,
             ready_timeout_s: float = READY_TIMEOUT_S, command_timeout_s: float = COMMAND_TIMEOUT_S,
             zenoh_security: bool = True, rt_policy: str = "none", robots: Sequence[int] | None = None,
-            router: ZenohRouter | None = None) -> RigOutcome:
+            router: ZenohRouter | None = None, fleet_start: str | None = None) -> RigOutcome:
     """Run ``scenario`` as separate processes in ``mode`` (lockstep or realtime).
 
     ``can``: ``auto`` (kernel vcan if every ``vcanN`` exists, else the
@@ -262,6 +262,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     of those robots' drivers and buses, their firmware; by default all), and ``router``, the host's
     Zenoh router, opened by the caller (linked to the other hosts' routers) and left open; the
     run's own security is then off (``zenoh_security`` must be False: the caller's router has none).
+    ``fleet_start``, such a host in real time: its plant announces (``"announce"``, the coordinator's)
+    or follows (``"follow"``) the fleet's start instant (``runtime.fleet_start``).
     """
     n = scenario.robot_count
     local = list(range(n)) if robots is None else sorted(robots)
@@ -269,6 +271,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
         raise RigSetupError(f"robots {robots}: distinct robots of the scenario's 0..{n - 1} expected")
     if router is not None and zenoh_security:
         raise RigSetupError("a router of the caller's has no run credentials: zenoh_security=False with router")
+    if fleet_start is not None and (mode != "realtime" or fleet_start not in ("announce", "follow")):
+        raise RigSetupError(f"fleet_start {fleet_start!r}: announce or follow, in real time only")
     use_kernel = use_kernel_can(can, n, local)  # before anything is written
     if kill_robot_at is not None and not (kill_robot_at[0] in local and kill_robot_at[1] >= 0.0):
         raise RigSetupError(f"kill_robot_at needs a robot of {local} and a time >= 0 s, got {kill_robot_at}")
@@ -327,7 +331,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                                       logs, lifeline) for k in local}
                 children.extend(firmware.values())
                 subset = None if robots is None else tuple(local)
-                plant = _spawn("plant", ["-m", "plant.process", *argv_of(PLANT_PRINCIPAL, rt=plant_rt, robots=subset)],
+                plant = _spawn("plant", ["-m", "plant.process", *argv_of(PLANT_PRINCIPAL, rt=plant_rt, robots=subset,
+                                                                         fleet_start=fleet_start)],
                                logs, lifeline, stdout_pipe=True)
                 children.append(plant)
                 outcome.children = {c.name: c.pid for c in children}

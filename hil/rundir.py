@@ -393,6 +393,7 @@ def _timing_lines(timing: dict[str, Any]) -> list[str]:
     if plant:
         lines += ["", f"Plant: {plant.get('ticks')} ticks, {plant.get('late_ticks', 0)} late, missing commands "
                       f"{plant.get('missing_commands')}, watchdog trips {plant.get('watchdog_trips')}."]
+    lines += _drift_lines(plant.get("drift"))
     cpu = cpu_per_tick_us(timing)
     if cpu:
         lines += ["", f"CPU per tick (all threads, while the rig ran): {sum(us for _, us in cpu):.0f} us in all; "
@@ -403,6 +404,32 @@ def _timing_lines(timing: dict[str, Any]) -> list[str]:
                           if b.get("load_at_real_time") is not None)
         lines += ["", f"Bus load at real time (1 Mbit/s): {loads}."]
     return lines
+
+
+def _drift_lines(drift: object) -> list[str]:
+    """A fleet over several hosts in real time (``hil.host.tick_drift``): how far each host's ticks were
+    from the coordinator's on the wall clock, and each host's behind the common start grid."""
+    if not isinstance(drift, dict):
+        return []
+    stride = drift.get("stride")
+    which = "every tick" if stride == 1 else f"one tick in {stride}"
+    lines = ["", f"Hosts' ticks on the wall clock ({drift.get('clock')}, {which}) against the coordinator "
+                 f"{drift.get('reference')}'s:", "",
+             "| host | ticks compared | offset p50/p99/max [us] | mean / first / last [us] |",
+             "|---|---|---|---|"]
+    for name, d in (drift.get("hosts") or {}).items():
+        lines.append(f"| {name} | {d.get('ticks_compared')} | {_us(d, 'p50_us')}/{_us(d, 'p99_us')}/"
+                     f"{_us(d, 'max_us')} | {_signed(d.get('mean_us'))} / {_signed(d.get('first_us'))} / "
+                     f"{_signed(d.get('last_us'))} |")
+    behind = drift.get("behind_start_us") or {}
+    if behind:
+        lines += ["", "Behind the common start grid (start + k T) p50/p99/max [us]: " + "; ".join(
+            f"{name} {_us(b, 'p50_us')}/{_us(b, 'p99_us')}/{_us(b, 'max_us')}" for name, b in behind.items()) + "."]
+    return lines
+
+
+def _signed(value: object) -> str:
+    return f"{value:+.0f}" if isinstance(value, int | float) else "-"
 
 
 def _fmt(value: object, digits: int = 3) -> str:

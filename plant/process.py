@@ -15,6 +15,12 @@ absolute deadlines of the monotonic clock, applying whatever command
 arrived last. Writes ``truth.csv`` and ``timing/plant.json``; prints
 ``PROGRESS <tick> <t_s>`` lines for the launcher.
 
+``--fleet-start announce|follow`` (real time, a host of a fleet): tick 0 at the fleet's start
+instant on the wall clock, announced by the coordinator's plant (``runtime.fleet_start``), instead
+of when this plant saw every robot ready; each tick's wall time (CLOCK_REALTIME) is then recorded
+(every ``tick_stamp_stride``-th tick) in ``timing/plant_ticks.json``, for the coordinator to say
+how far the hosts' ticks drifted apart.
+
 ``--robots 0,1,2``: the plant of one host of a fleet spread over several (``hil.host``): the drivers,
 buses and ``truth.csv`` columns of those robots only, the others' being another host's. Its physics
 still steps the whole fleet's state (the others held at zero volts, their columns dropped): the
@@ -39,10 +45,11 @@ from plant.simulator import truth_columns
 from protocols.can_codec import Sync, wrap_uint32
 from protocols.neighbour import ready_key_all
 from runtime.canbus import open_bus, quiet_socketcand_client_logs, send_batch
-from runtime.clock import monotonic_ns, sleep_until_ns
+from runtime.clock import monotonic_ns, monotonic_of_wall_ns, sleep_until_ns, wall_clock_ns
 from runtime.driver_profiles import driver_profile
 from runtime.faults import CanFaults, CrashSchedule, DriverFaultSchedule
 from runtime.fleet import build_plant
+from runtime.fleet_start import fleet_start
 from runtime.realtime import apply_or_exit
 from runtime.rigargs import RigArgs, StopRequest, parse_rig_args
 from runtime.scenario import load_scenario
@@ -51,6 +58,17 @@ from runtime.truth_csv import write_truth_csv
 from runtime.zenoh_setup import open_client
 
 PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
+MAX_TICK_STAMPS = 10_000  # --fleet-start: at most this many ticks' wall times in timing/plant_ticks.json
+
+
+def tick_stamp_stride(ticks: int) -> int:
+    """Every how many ticks a fleet's real-time plant records the tick's wall time: the same on every host
+    (it depends on the scenario only), at most ``MAX_TICK_STAMPS`` stamps.
+
+    >>> tick_stamp_stride(1500), tick_stamp_stride(30_000), tick_stamp_stride(1_800_000)
+    (1, 3, 180)
+    """
+    return max(1, -(-ticks // MAX_TICK_STAMPS))
 
 
 class PlantRig:
@@ -102,6 +120,9 @@ class PlantRig:
         self.physics = LatencyStats()  # sensing and integration, per tick
         self.can_send = LatencyStats()  # sending a tick's frames on every bus
         self.command_wait = LatencyStats()  # lockstep: waiting for every robot's command
+        self.start_wall_ns: int | None = None  # --fleet-start: the fleet's tick 0 [ns since the epoch]
+        self.tick_wall_ns: list[int] = []  # --fleet-start: the wall time each stamped tick started at [ns]
+        self.stamp_stride = tick_stamp_stride(scenario.ticks)
 
     def send_feedback(self, tick: int) -> None:
         """Every robot's driver frames of this tick (feedback, status), then SYNC(tick)."""
@@ -215,7 +236,14 @@ class PlantRig:
             "command_wait_us": self.command_wait.summary(),
             "can_faults": None if self.can_faults is None else [f.stats.as_dict() for f in self.can_faults],
             "rejoined_at_ticks": self.rejoined,
+            **({} if self.start_wall_ns is None else {"fleet_start": {
+                "role": self.args.fleet_start, "start_wall_ns": self.start_wall_ns,
+                "tick_stamps": "plant_ticks.json"}}),
         }, indent=2) + "\n")
+        if self.start_wall_ns is not None:
+            (timing_dir / "plant_ticks.json").write_text(json.dumps({
+                "clock": "CLOCK_REALTIME", "start_wall_ns": self.start_wall_ns, "period_ns": self.period_ns,
+                "stride": self.stamp_stride, "wall_ns": self.tick_wall_ns}) + "\n")
 
     def close(self) -> None:
         if self.ready_watch is not None:
@@ -229,6 +257,7 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
     ticks = rig.scenario.ticks
     session = open_client(args.router_port, credential=args.zenoh_credential())
     start_wall, start_cpu = time.monotonic(), time.process_time()
+    start_token = None  # the fleet's start instant, held by the coordinator's plant while it runs
     try:
         try:
             if rig.crashes.crashes and args.mode == "lockstep":
@@ -237,8 +266,22 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
         except TimeoutError as exc:
             print(f"plant: {exc}", file=sys.stderr)
             return 3
-        start_wall, start_cpu = time.monotonic(), time.process_time()
-        epoch_ns = monotonic_ns()  # real time: t = 0 is now, once every firmware is ready
+        if args.fleet_start is not None:  # real time on a host of a fleet: t = 0 at the fleet's instant
+            try:
+                rig.start_wall_ns, start_token = fleet_start(session, args.fleet_start, args.ready_timeout_s,
+                                                             lambda: StopRequest.requested)
+            except TimeoutError as exc:
+                print(f"plant: {exc}", file=sys.stderr)
+                return 3
+            epoch_ns = monotonic_of_wall_ns(rig.start_wall_ns)
+            late_ms = (monotonic_ns() - epoch_ns) / 1e6
+            if late_ms > 0:
+                print(f"plant: the fleet's start instant passed {late_ms:.1f} ms ago; catching up",
+                      file=sys.stderr, flush=True)
+        else:
+            epoch_ns = monotonic_ns()  # real time: t = 0 is now, once every firmware is ready
+        # the run's wall time starts at tick 0 (a fleet's instant is up to a second ahead)
+        start_wall, start_cpu = max(time.monotonic(), epoch_ns * 1e-9), time.process_time()
         last_progress = 0.0
         for tick in (range(ticks) if args.mode == "lockstep" else _realtime_ticks(rig, ticks, epoch_ns)):
             if StopRequest.requested:
@@ -259,6 +302,8 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
                 last_progress = wall
                 _tell_launcher(f"PROGRESS {rig.done} {rig.done * rig.period_ns * 1e-9:.3f}")
     finally:
+        if start_token is not None:
+            start_token.undeclare()
         session.close()
         rig.close()
     rig.write(time.monotonic() - start_wall, time.process_time() - start_cpu)
@@ -288,6 +333,8 @@ def _realtime_ticks(rig: PlantRig, ticks: int, epoch_ns: int):  # noqa: ANN202
         if monotonic_ns() > deadline + rig.period_ns:
             rig.late_ticks += 1
         rig.tick_lateness.add(sleep_until_ns(deadline) - deadline)
+        if rig.start_wall_ns is not None and tick % rig.stamp_stride == 0:
+            rig.tick_wall_ns.append(wall_clock_ns())
         yield tick
 
 

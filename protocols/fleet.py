@@ -8,6 +8,10 @@
   is UTF-8 JSON ``{"ended": ..., "failure": ..., "ticks": ...}``.
 - ``formation/v1/fleet/host/<name>/file/<path>``: a queryable over its run directory (``.../file/**``):
   one reply per file, the key naming its path in the directory (``can/vcan0.log``), the payload its bytes.
+- ``formation/v1/fleet/start/<wall_ns>``: real time only, a liveliness token held by the coordinator's
+  plant for the whole run: the fleet's tick 0 is at ``wall_ns`` nanoseconds since the Unix epoch on
+  CLOCK_REALTIME (``time.time_ns()``), the one clock that hosts share (through NTP or PTP on real
+  machines). Every host's plant starts its own monotonic grid of ticks at that instant.
 
 Host names are those of ``runtime.deployment`` (``[A-Za-z0-9_-]``, 1..32 characters): valid key chunks.
 """
@@ -22,6 +26,8 @@ _FLEET = f"{KEY_PREFIX}/fleet/host"
 _NAME = re.compile(r"[A-Za-z0-9_-]{1,32}")
 _DIGEST = re.compile(r"[0-9a-f]{16}")
 _PATH_CHUNK = re.compile(r"[A-Za-z0-9_.-]+")
+_START = f"{KEY_PREFIX}/fleet/start"
+_WALL_NS = re.compile(r"[0-9]{1,20}")
 
 
 def _name(name: str) -> str:
@@ -114,3 +120,38 @@ def file_path_of(name: str, key: str) -> str | None:
     except ValueError:
         return None
     return path
+
+
+def fleet_start_key(wall_ns: int) -> str:
+    """The fleet's start instant (real time): tick 0 at ``wall_ns`` [ns since the Unix epoch, CLOCK_REALTIME].
+
+    >>> fleet_start_key(1_767_225_600_000_000_000)
+    'formation/v1/fleet/start/1767225600000000000'
+    """
+    if isinstance(wall_ns, bool) or not isinstance(wall_ns, int) or not 0 < wall_ns < 2**63:
+        raise ValueError(f"a start instant is a positive int of ns since the epoch, got {wall_ns!r}")
+    return f"{_START}/{wall_ns}"
+
+
+def fleet_start_key_all() -> str:
+    """Every start-instant token.
+
+    >>> fleet_start_key_all()
+    'formation/v1/fleet/start/*'
+    """
+    return f"{_START}/*"
+
+
+def parse_fleet_start_key(key: str) -> int | None:
+    """The instant [ns since the epoch] of a start key, None for any other key.
+
+    >>> parse_fleet_start_key("formation/v1/fleet/start/1767225600000000000")
+    1767225600000000000
+    >>> parse_fleet_start_key("formation/v1/fleet/start/soon") is None
+    True
+    """
+    prefix = f"{_START}/"
+    if not key.startswith(prefix) or not _WALL_NS.fullmatch(key[len(prefix):]):
+        return None
+    wall_ns = int(key[len(prefix):])
+    return wall_ns if 0 < wall_ns < 2**63 else None

@@ -7,7 +7,11 @@ The process layers time their loops with :func:`monotonic_ns` or the
 ``sleep(period)`` in a loop; the wall clock is read only for MAVLink
 signing timestamps (:func:`mavlink_signing_epoch_10us`) and for the
 recordings' time stamps (:func:`wall_clock_ns`: firmware traces, the
-MAVLink router's tlogs), which are set beside the candump logs' wall clock.
+MAVLink router's tlogs), which are set beside the candump logs' wall clock,
+and across the hosts of a fleet in real time, the one clock they share: the
+fleet's start instant (:func:`monotonic_of_wall_ns` puts it on this host's
+monotonic clock) and the wall time of each plant tick, to say how far the
+hosts' ticks drifted apart.
 
 - :func:`monotonic_ns`: ``time.monotonic_ns()`` (CLOCK_MONOTONIC on Linux); :func:`thread_cpu_ns`:
   the calling thread's CPU time, for what a piece of work costs.
@@ -64,6 +68,7 @@ __all__ = [
     "PhaseRule",
     "monotonic_ns",
     "monotonic_of_stamp",
+    "monotonic_of_wall_ns",
     "sleep_until_ns",
     "thread_cpu_ns",
     "wall_clock_ns",
@@ -467,6 +472,31 @@ def wall_clock_ns() -> int:
     """Now on the wall clock [ns since the Unix epoch] (``time.time_ns``, CLOCK_REALTIME): the clock of
     the candump logs, for records that are set beside them; never for intervals."""
     return time.time_ns()
+
+
+def monotonic_of_wall_ns(wall_ns: int, clock: Clock = monotonic_ns, wall: Clock = wall_clock_ns,
+                         samples: int = 5) -> int:
+    """An instant on the wall clock (CLOCK_REALTIME) [ns since the epoch], moved onto ``clock`` [ns].
+
+    Reads the two clocks ``samples`` times, each wall reading between two monotonic ones, and uses
+    the tightest pair (its midpoint): the error is at most half that pair's window, about a
+    microsecond, unless the wall clock is stepped while it reads. Afterwards the instant is kept on
+    the monotonic clock: a later step of the wall clock (NTP) does not move it.
+
+    >>> ticks = iter(range(0, 100, 2))
+    >>> monotonic_of_wall_ns(1_000_500, clock=lambda: next(ticks), wall=lambda: 1_000_000, samples=1)
+    501
+    """
+    best: tuple[int, int, int] | None = None
+    for _ in range(max(1, samples)):
+        before = clock()
+        now_wall = wall()
+        after = clock()
+        if best is None or after - before < best[0]:
+            best = (after - before, (before + after) // 2, now_wall)
+    assert best is not None
+    _, now_mono, now_wall = best
+    return now_mono + (wall_ns - now_wall)
 
 
 def mavlink_signing_epoch_10us() -> int:

@@ -43,6 +43,9 @@ class RigArgs:
     restart: bool = False  # a firmware restarted by the launcher after an injected crash (runtime.faults)
     rt: RtSettings | None = None  # SCHED_FIFO priority, CPUs, memory lock (runtime.realtime); None: the default
     robots: tuple[int, ...] | None = None  # the plant: only these robots' drivers and buses (a host of a fleet)
+    # the plant of a host of a fleet in real time: "announce" (the coordinator's) or "follow" the fleet's
+    # start instant (runtime.fleet_start); None: t = 0 when this plant sees every robot ready
+    fleet_start: str | None = None
 
     def bus_config(self, robot: int) -> BusConfig:
         """The bus of robot ``robot``: ``vcan{robot}`` on the medium, or a kernel SocketCAN interface."""
@@ -83,6 +86,8 @@ class RigArgs:
             argv += self.rt.to_argv()
         if self.robots is not None:
             argv += ["--robots", ",".join(str(k) for k in self.robots)]
+        if self.fleet_start is not None:
+            argv += ["--fleet-start", self.fleet_start]
         return argv
 
 
@@ -108,6 +113,9 @@ def parse_rig_args(argv: list[str] | None, prog: str, needs_robot: bool) -> RigA
                         help="firmware restarted after an injected crash: resume from its checkpoint")
     parser.add_argument("--robots", metavar="LIST",
                         help="the plant: only these robots' drivers, buses and truth (comma-separated)")
+    parser.add_argument("--fleet-start", choices=("announce", "follow"),
+                        help="the real-time plant of a host of a fleet: announce the fleet's start instant (the "
+                             "coordinator's) or follow it (runtime.fleet_start)")
     add_rt_arguments(parser)
     a = parser.parse_args(argv)
     try:
@@ -119,6 +127,8 @@ def parse_rig_args(argv: list[str] | None, prog: str, needs_robot: bool) -> RigA
     for name in ("ready_timeout", "command_timeout"):
         if not getattr(a, name) > 0:
             parser.error(f"--{name.replace('_', '-')} must be a positive number of seconds, got {getattr(a, name)}")
+    if a.fleet_start is not None and a.mode != "realtime":
+        parser.error("--fleet-start needs --mode realtime (lockstep needs no common clock)")
     robots = None
     if a.robots is not None:
         try:
@@ -129,7 +139,7 @@ def parse_rig_args(argv: list[str] | None, prog: str, needs_robot: bool) -> RigA
             parser.error(f"--robots must list distinct robot indices >= 0, got {a.robots!r}")
     return RigArgs(a.scenario, a.run_dir, a.mode, a.router_port, a.can_interface, a.can_port,
                    a.channel_prefix, a.robot, a.mavlink_port, a.ready_timeout, a.command_timeout,
-                   a.zenoh_credentials, a.restart, rt, robots)
+                   a.zenoh_credentials, a.restart, rt, robots, a.fleet_start)
 
 
 class StopRequest:
