@@ -152,6 +152,7 @@ def _cmd_host(args: argparse.Namespace) -> int:
         deployment = load_deployment(args.deployment)
         spec = deployment.host(args.name)
         scenario = fleet_scenario(deployment)
+        deployment.check_tls_files(spec.name)
         use_kernel_can(args.can, scenario.robot_count, spec.robots)
     except (DeploymentError, RigSetupError) as exc:
         raise UsageError(str(exc)) from None

@@ -29,9 +29,17 @@ Each host runs an agent (this module) that
    ``timing/plant.json`` says how far each host's ticks were from the coordinator's on the wall
    clock (:func:`tick_drift`).
 
-Zenoh security across hosts: none in this first step (see the README, "A fleet on several hosts"):
-the routers take any session, on loopback and on the host's address. Between real machines, use
-TLS between the routers.
+Zenoh security across hosts: with a ``[tls]`` section in the deployment the routers' links are TLS
+(``tls/ADDRESS:PORT``): a router verifies the certificate of each router it connects to against the
+CA, its name being the address it connects to (zenoh's ``verify_name_on_connect``), and with
+``mutual = true`` the listening router verifies the connecting one's too. Before its router links,
+the agent makes the same TLS handshake itself with each router it will connect to
+(:func:`check_tls_link`), so that a certificate refused either way ends it at once with a message
+naming the host and why (zenoh would retry in silence). There is no authentication or access
+control of the sessions themselves: any holder of a certificate the CA signed (with ``mutual``; any
+client at all without it) may link a router to the fleet and publish any robot's state; and the
+loopback endpoint, for the host's own processes, stays plain TCP without credentials (see the
+README, "A fleet on several hosts").
 """
 
 from __future__ import annotations
@@ -40,6 +48,8 @@ import hashlib
 import json
 import queue
 import shutil
+import socket
+import ssl
 import sys
 import threading
 import time
@@ -68,11 +78,12 @@ from runtime.deployment import Deployment, DeploymentError, HostSpec
 from runtime.rigargs import COMMAND_TIMEOUT_S
 from runtime.scenario import Scenario, load_scenario
 from runtime.truth_csv import RunDirectoryError, read_truth_csv, write_truth_csv
-from runtime.zenoh_setup import ZenohRouter
+from runtime.zenoh_setup import TlsFiles, ZenohRouter
 
 HOSTS_TIMEOUT_S = 60.0  # wall: every host's agent up and linked
 COLLECT_TIMEOUT_S = 120.0  # wall: every other host's result, after ours
 FILE_QUERY_TIMEOUT_S = 60.0
+TLS_REFUSAL_WAIT_S = 1.0  # mutual TLS: how long after its handshake a router has to refuse our certificate
 _SERVED = ("truth.csv", "scenario.toml", "can", "timing", "trace", "logs", "mavlink")
 # per-robot entries of timing/plant.json, in the order of its "robots"
 _PLANT_PER_ROBOT = ("missing_commands", "watchdog_trips", "over_current_trips", "rejected_commands",
@@ -310,10 +321,60 @@ def _wait_for_hosts(presence: HostPresence, deployment: Deployment, digest: str,
         if not missing:
             return
         if time.monotonic() > deadline:
+            tls = (", and with TLS does its certificate verify, and ours on its side? A host that connects to "
+                   "another checks it and says why" if deployment.tls is not None else "")
             raise FleetError("hosts not reached within {:g} s: {} (is each agent started, and can this host "
-                             "reach its address?)".format(timeout_s, ", ".join(
-                                 f"{n} ({deployment.host(n).endpoint})" for n in missing)))
+                             "reach its address{}?)".format(timeout_s, ", ".join(
+                                 f"{n} ({deployment.host(n).endpoint})" for n in missing), tls))
         time.sleep(0.05)
+
+
+def check_tls_link(host: HostSpec, files: TlsFiles, deadline: float) -> None:
+    """Make the TLS handshake that our router will make with ``host``'s, with Python's ``ssl``, and say
+    why it fails, where zenoh retries a refused link in silence: ``host``'s certificate must verify
+    against our CA with its address as a subject alternative name; with mutual TLS it must accept
+    ours (a refusal comes as an alert after the handshake: :data:`TLS_REFUSAL_WAIT_S`). Until
+    ``deadline`` (``time.monotonic()``) a router not listening yet is waited for.
+
+    Raises
+    ------
+    FleetError
+        Its certificate does not verify, or it refused ours; naming the host, its endpoint and the
+        file (not raised if it never listened: then zenoh's own wait for the hosts says so).
+    """
+    assert files.root_ca_certificate is not None
+    context = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)  # verifies the chain and the name
+    context.load_verify_locations(cafile=str(files.root_ca_certificate))
+    if files.mutual and files.certificate is not None and files.private_key is not None:
+        context.load_cert_chain(str(files.certificate), str(files.private_key))
+    where = f"host {host.name} ({host.endpoint})"
+    while True:
+        try:
+            raw = socket.create_connection((host.address, host.port), timeout=2.0)
+        except OSError:  # not listening yet, or not reachable yet
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.2)
+            continue
+        ours = f" and our certificate {files.certificate}" if files.mutual else ""
+        try:
+            with raw, context.wrap_socket(raw, server_hostname=host.address) as link:
+                if files.mutual:
+                    link.settimeout(TLS_REFUSAL_WAIT_S)
+                    try:  # a router says nothing first: what comes is its refusal of our certificate
+                        if link.recv(1) == b"":
+                            raise FleetError(f"{where} closed the TLS link at once: it refused the link{ours}")
+                    except TimeoutError:
+                        pass
+                return
+        except ssl.SSLCertVerificationError as exc:
+            raise FleetError(f"{where}: its certificate does not verify against {files.root_ca_certificate} for "
+                             f"the address {host.address}: {exc.verify_message}") from None
+        except ssl.SSLError as exc:
+            raise FleetError(f"{where} refused the TLS link{ours}: {exc.reason or exc}") from None
+        except OSError as exc:  # reset in the handshake or right after it
+            raise FleetError(f"{where} cut the TLS link in its handshake ({exc.strerror or exc}): it refused the "
+                             f"link{ours}") from None
 
 
 def _watch_hosts(presence: HostPresence, stop: threading.Event, deployment: Deployment) -> None:
@@ -493,20 +554,27 @@ def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "locks
         raise DeploymentError(f"--mode must be lockstep or realtime, got {mode!r}")
     spec = deployment.host(name)
     scenario = fleet_scenario(deployment)
+    deployment.check_tls_files(name)
     digest = scenario_digest(scenario, mode)
+    others = deployment.connects_to(name)
+    tls = deployment.tls_of(name)
+    if tls is not None:
+        deadline = time.monotonic() + hosts_timeout_s
+        for other in others:
+            check_tls_link(other, tls, deadline)
     host_dir = out / "hosts" / name if spec.coordinator else out
     host_dir.mkdir(parents=True, exist_ok=True)
-    others = deployment.connects_to(name)
     router = ZenohRouter(listen_also=[spec.endpoint], connect=[h.endpoint for h in others],
-                         lease_s=deployment.lease_s)
+                         lease_s=deployment.lease_s, link_tls=tls)
     with router:
         session = router.session
         token = session.liveliness().declare_token(host_present_key(name, digest))
         presence = HostPresence(session)
         try:
             _wait_for_hosts(presence, deployment, digest, hosts_timeout_s)
-            print(f"formation-sil host {name}: hosts {', '.join(h.name for h in deployment.hosts)} linked; "
-                  f"robots {', '.join(map(str, spec.robots))} here", file=sys.stderr, flush=True)
+            over = "TCP" if tls is None else "mutual TLS" if tls.mutual else "TLS"
+            print(f"formation-sil host {name}: hosts {', '.join(h.name for h in deployment.hosts)} linked over "
+                  f"{over}; robots {', '.join(map(str, spec.robots))} here", file=sys.stderr, flush=True)
             stop = threading.Event()
             watcher = threading.Thread(target=_watch_hosts, args=(presence, stop, deployment), daemon=True)
             watcher.start()

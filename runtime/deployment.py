@@ -21,10 +21,24 @@ A TOML file names the hosts, their addresses and which robots each runs::
     address = "192.168.1.11"
     robots = [3, 4]
 
+    [tls]                                  # optional: TLS between the routers (tls/ADDRESS:PORT)
+    root_ca_certificate = "pki/ca.pem"     # the CA that signed every host's certificate
+    mutual = false                         # optional: also the listening router verifies the other's
+                                           # certificate (mutual TLS), and refuses it if the CA did not sign it
+
+    [tls.hosts.a]                          # one table per host: its certificate (subject alternative name:
+    certificate = "pki/a.pem"              # IP:its address) and private key; only a's are read on host a
+    private_key = "pki/a.key"
+
+    [tls.hosts.b]
+    certificate = "pki/b.pem"
+    private_key = "pki/b.key"
+
 Parsing is pure (:func:`parse_deployment` on a text; :func:`load_deployment` reads the file);
 every error is one line naming the key (``hosts[1].robots``), its unit and its range, as the
 scenario's are. Whether the robots match a scenario (every robot on exactly one host) is
-checked by :meth:`Deployment.check_robots`, once the scenario is known.
+checked by :meth:`Deployment.check_robots`, once the scenario is known; whether a host's TLS files
+are there and usable by :meth:`Deployment.check_tls_files`, on that host.
 
 Exceptions: ``DeploymentError`` (a ``ValueError``).
 """
@@ -33,16 +47,21 @@ from __future__ import annotations
 
 import ipaddress
 import re
+import stat
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+
+from runtime.zenoh_setup import TlsFiles
 
 DEFAULT_PORT = 7447
 DEFAULT_LEASE_S = 2.0  # zenoh's own is 10 s: see Deployment.lease_s
 LEASE_RANGE_S = (0.5, 60.0)
 _NAME = re.compile(r"[A-Za-z0-9_-]{1,32}")
-_TOP_KEYS = ("scenario", "seed", "duration_s", "port", "lease_s", "hosts")
+_TOP_KEYS = ("scenario", "seed", "duration_s", "port", "lease_s", "hosts", "tls")
 _HOST_KEYS = ("name", "address", "robots", "coordinator", "port")
+_TLS_KEYS = ("root_ca_certificate", "mutual", "hosts")
+_TLS_HOST_KEYS = ("certificate", "private_key")
 _MAX_ROBOT = 255
 
 
@@ -64,6 +83,8 @@ class HostSpec:
     port : int
         The TCP port its Zenoh router listens on at ``address``.
     coordinator : bool
+    protocol : str
+        ``tcp``, or ``tls`` when the deployment has a ``[tls]`` section.
     """
 
     name: str
@@ -71,18 +92,19 @@ class HostSpec:
     robots: tuple[int, ...]
     port: int
     coordinator: bool = False
+    protocol: str = "tcp"
 
     @property
     def endpoint(self) -> str:
-        """Its router's Zenoh locator, ``tcp/ADDRESS:PORT`` (IPv6 in brackets).
+        """Its router's Zenoh locator, ``tcp/ADDRESS:PORT`` or ``tls/...`` (IPv6 in brackets).
 
         >>> HostSpec("a", "10.0.0.1", (0,), 7447).endpoint
         'tcp/10.0.0.1:7447'
-        >>> HostSpec("b", "fd00::2", (1,), 7447).endpoint
-        'tcp/[fd00::2]:7447'
+        >>> HostSpec("b", "fd00::2", (1,), 7447, protocol="tls").endpoint
+        'tls/[fd00::2]:7447'
         """
         host = f"[{self.address}]" if ":" in self.address else self.address
-        return f"tcp/{host}:{self.port}"
+        return f"{self.protocol}/{host}:{self.port}"
 
 
 @dataclass(frozen=True)
@@ -104,6 +126,9 @@ class Deployment:
         state (5 s) before it gives the neighbour up on its own: a cut link would be seen as robots
         gone silent, not as a host gone. 2 s is seen within 2.5 s, and keep-alives every 0.5 s leave
         room for a loaded host or a lossy link (one lost keep-alive is not a cut).
+    tls : dict[str, TlsFiles] | None
+        ``[tls]``: each host's TLS files by host name (the CA's, its own certificate and key, mutual or
+        not; paths resolved against the deployment file's directory), None: the routers' links are TCP.
     """
 
     hosts: tuple[HostSpec, ...]
@@ -111,6 +136,7 @@ class Deployment:
     seed: int | None = None
     duration_s: float | None = None
     lease_s: float = DEFAULT_LEASE_S
+    tls: dict[str, TlsFiles] | None = None  # (a dict: a Deployment is not hashable)
 
     def host(self, name: str) -> HostSpec:
         """The host called ``name``.
@@ -149,6 +175,40 @@ class Deployment:
                 return h
         raise DeploymentError(f"robot {robot} is on no host of the deployment")
 
+    def tls_of(self, name: str) -> TlsFiles | None:
+        """Host ``name``'s TLS files (``[tls]``), None without TLS."""
+        return None if self.tls is None else self.tls[self.host(name).name]
+
+    def check_tls_files(self, name: str) -> None:
+        """Host ``name``'s TLS files are there and usable: the CA's and its certificate hold PEM
+        certificates, its private key a PEM private key readable by its owner only (as ssh asks of a key:
+        a key that others can read is as good as theirs). Nothing to check without ``[tls]``.
+
+        Raises
+        ------
+        DeploymentError
+            One line naming the key and the file.
+        """
+        files = self.tls_of(name)
+        if files is None:
+            return
+        keys = {"tls.root_ca_certificate": (files.root_ca_certificate, "CERTIFICATE"),
+                f"tls.hosts.{name}.certificate": (files.certificate, "CERTIFICATE"),
+                f"tls.hosts.{name}.private_key": (files.private_key, "PRIVATE KEY")}
+        for key, (path, kind) in keys.items():
+            assert path is not None  # set by parse_deployment
+            try:
+                text = path.read_text(encoding="ascii", errors="replace")
+                mode = path.stat().st_mode
+            except OSError as exc:
+                raise DeploymentError(f"deployment key '{key}': cannot read {path}: {exc.strerror}") from None
+            if f"-----BEGIN {kind}-----" not in text and not (
+                    kind == "PRIVATE KEY" and re.search(r"-----BEGIN [A-Z]+ PRIVATE KEY-----", text)):
+                raise DeploymentError(f"deployment key '{key}': {path} holds no PEM {kind.lower()}")
+            if kind == "PRIVATE KEY" and mode & (stat.S_IRWXG | stat.S_IRWXO):
+                raise DeploymentError(f"deployment key '{key}': {path} is open to others (mode "
+                                      f"{stat.S_IMODE(mode):04o}); make it readable by its owner only (chmod 600)")
+
     def check_robots(self, robot_count: int) -> None:
         """Every robot ``0 .. robot_count - 1`` of the scenario on exactly one host, and no other.
 
@@ -180,6 +240,51 @@ def _unknown(table: dict[str, object], known: tuple[str, ...], where: str) -> No
     for key in table:
         if key not in known:
             raise DeploymentError(f"unknown deployment key '{where}{key}' (known: {', '.join(known)})")
+
+
+def _path(value: object, where: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise DeploymentError(f"deployment key '{where}' must be a file name; got {value!r}")
+    return value
+
+
+def _tls(raw: object, hosts: tuple[HostSpec, ...], base: Path) -> dict[str, TlsFiles]:
+    """The ``[tls]`` section: each host's TLS files."""
+    if not isinstance(raw, dict):
+        raise DeploymentError("deployment key 'tls' must be a table ([tls])")
+    _unknown(raw, _TLS_KEYS, "tls.")
+    if "root_ca_certificate" not in raw:
+        raise DeploymentError("missing deployment key 'tls.root_ca_certificate' (the CA that signed every host's "
+                              "certificate)")
+    ca = base / _path(raw["root_ca_certificate"], "tls.root_ca_certificate")
+    mutual = raw.get("mutual", False)
+    if not isinstance(mutual, bool):
+        raise DeploymentError(f"deployment key 'tls.mutual' must be true or false; got {mutual!r}")
+    per_host = raw.get("hosts")
+    if not isinstance(per_host, dict):
+        raise DeploymentError("deployment key 'tls.hosts' must be a table of one table per host ([tls.hosts.NAME] "
+                              "with certificate and private_key)")
+    names = [h.name for h in hosts]
+    for name in per_host:
+        if name not in names:
+            raise DeploymentError(f"deployment key 'tls.hosts.{name}': no host {name!r} in 'hosts' "
+                                  f"(hosts: {', '.join(names)})")
+    files: dict[str, TlsFiles] = {}
+    for name in names:
+        where = f"tls.hosts.{name}"
+        own = per_host.get(name)
+        if own is None:
+            raise DeploymentError(f"missing deployment key '{where}' (host {name}'s certificate and private_key)")
+        if not isinstance(own, dict):
+            raise DeploymentError(f"deployment key '{where}' must be a table ([{where}])")
+        _unknown(own, _TLS_HOST_KEYS, f"{where}.")
+        for key in _TLS_HOST_KEYS:
+            if key not in own:
+                raise DeploymentError(f"missing deployment key '{where}.{key}'")
+        certificate = base / _path(own["certificate"], f"{where}.certificate")
+        private_key = base / _path(own["private_key"], f"{where}.private_key")
+        files[name] = TlsFiles(root_ca_certificate=ca, certificate=certificate, private_key=private_key, mutual=mutual)
+    return files
 
 
 def _host(raw: object, i: int, default_port: int) -> HostSpec:
@@ -271,7 +376,11 @@ def parse_deployment(text: str, source: str = "deployment", base: Path | None = 
     if isinstance(lease, bool) or not isinstance(lease, int | float) or not low <= lease <= high:
         raise DeploymentError(f"deployment key 'lease_s' must be in [{low:g}, {high:g}] s; got {lease!r}")
     path = None if scenario is None else (base or Path()) / scenario
-    return Deployment(hosts, path, seed, None if duration is None else float(duration), float(lease))
+    tls = None
+    if "tls" in raw:
+        tls = _tls(raw["tls"], hosts, base or Path())
+        hosts = tuple(HostSpec(h.name, h.address, h.robots, h.port, h.coordinator, "tls") for h in hosts)
+    return Deployment(hosts, path, seed, None if duration is None else float(duration), float(lease), tls)
 
 
 def load_deployment(path: str | Path) -> Deployment:

@@ -426,7 +426,12 @@ class TlsFiles:
     alternative names must hold the address connected to (``127.0.0.1``
     here: zenoh verifies the name); ``certificate`` and ``private_key``
     are the client's own, for mTLS (the ``connect_*`` keys; ``mutual`` is
-    implied on a client that has them).
+    implied on a client that has them). On a router linked to other routers
+    over TLS (a host of a fleet, ``router_config(link_tls=...)``), all four:
+    its certificate and key when it listens and, with ``mutual``, when it
+    connects; the CA verifies the routers it connects to (their address must
+    be a subject alternative name of theirs) and, with ``mutual``, those that
+    connect to it.
     """
 
     root_ca_certificate: Path | None = None
@@ -459,6 +464,16 @@ class TlsFiles:
             settings["transport/link/tls/connect_private_key"] = str(self.private_key)
         return settings
 
+    def _linked_router_settings(self) -> dict[str, Any]:
+        if self.root_ca_certificate is None:
+            raise ValueError("a router linked to others over TLS needs the root CA certificate that signed theirs")
+        settings = self._router_settings()  # listen with its certificate; mutual: verify theirs
+        settings["transport/link/tls/verify_name_on_connect"] = True
+        if self.mutual:  # and present its own when it connects (zenoh's enable_mtls covers both sides)
+            settings["transport/link/tls/connect_certificate"] = str(self.certificate)
+            settings["transport/link/tls/connect_private_key"] = str(self.private_key)
+        return settings
+
 
 def _confined_settings(mode: str, listen: list[str], connect: list[str]) -> dict[str, Any]:
     return {"mode": mode, "listen/endpoints": listen, "connect/endpoints": connect,
@@ -474,7 +489,7 @@ def _config(settings: Mapping[str, Any]) -> zenoh.Config:
 
 def router_config(port: int, *, security: RouterSecurity | None = None, tls: TlsFiles | None = None,
                   listen_also: Sequence[str] = (), connect: Sequence[str] = (),
-                  lease_s: float | None = None) -> zenoh.Config:
+                  lease_s: float | None = None, link_tls: TlsFiles | None = None) -> zenoh.Config:
     """Configuration of the rig's routing session: listens on ``tcp/127.0.0.1:{port}`` only.
 
     With ``security``: it authenticates every session against the
@@ -488,13 +503,15 @@ def router_config(port: int, *, security: RouterSecurity | None = None, tls: Tls
     lease the router announces on its links (zenoh's ``transport/link/tx/lease``, 10 s by default; it
     sends a keep-alive every quarter of it): a peer that hears nothing from it for that long drops the
     link, and with it every liveliness token that came over it. Each side of a link announces its own,
-    so a shorter one here leaves its clients' keep-alives as they are.
+    so a shorter one here leaves its clients' keep-alives as they are. ``link_tls``: the links to the
+    other routers are TLS (their endpoints ``tls/...``), with these files (see :class:`TlsFiles`); the
+    loopback endpoint, for the host's own processes, stays TCP.
 
     Raises
     ------
     ValueError
-        If ``port`` is not an int in [1, 65535], ``tls`` lacks the router's certificate or key, or
-        ``lease_s`` is not in [0.1, 3600] s.
+        If ``port`` is not an int in [1, 65535], ``tls`` lacks the router's certificate or key,
+        ``link_tls`` any of its three files, both are given, or ``lease_s`` is not in [0.1, 3600] s.
     """
     settings = _confined_settings("router", [loopback_endpoint(port, "tls" if tls else "tcp"), *listen_also],
                                   list(connect))
@@ -508,8 +525,12 @@ def router_config(port: int, *, security: RouterSecurity | None = None, tls: Tls
         settings["transport/auth/usrpwd/dictionary_file"] = str(security.dictionary_file)
         if security.access_control is not None:
             settings["access_control"] = security.access_control
+    if tls is not None and link_tls is not None:
+        raise ValueError("tls (on loopback) and link_tls (to other routers): one or the other")
     if tls is not None:
         settings.update(tls._router_settings())
+    if link_tls is not None:
+        settings.update(link_tls._linked_router_settings())
     return _config(settings)
 
 
@@ -608,6 +629,8 @@ class ZenohRouter:
         A host of a fleet over several hosts: see :func:`router_config`.
     lease_s : float, optional
         The lease it announces on its links [s] (see :func:`router_config`); zenoh's 10 s by default.
+    link_tls : TlsFiles, optional
+        TLS on the links to the other routers, loopback TCP (see :func:`router_config`).
 
     Attributes
     ----------
@@ -627,7 +650,7 @@ class ZenohRouter:
 
     def __init__(self, port: int | None = None, *, attempts: int = 5, security: RouterSecurity | None = None,
                  tls: TlsFiles | None = None, listen_also: Sequence[str] = (), connect: Sequence[str] = (),
-                 lease_s: float | None = None) -> None:
+                 lease_s: float | None = None, link_tls: TlsFiles | None = None) -> None:
         if port is not None:
             loopback_endpoint(port)  # validates
         if isinstance(attempts, bool) or not isinstance(attempts, int) or attempts < 1:
@@ -639,6 +662,7 @@ class ZenohRouter:
         self._listen_also = tuple(listen_also)
         self._connect = tuple(connect)
         self._lease_s = lease_s
+        self._link_tls = link_tls
         self._session: zenoh.Session | None = None
         self._port: int | None = None
 
@@ -668,7 +692,7 @@ class ZenohRouter:
             try:
                 config = router_config(port, security=self._security, tls=self._tls,
                                        listen_also=self._listen_also, connect=self._connect,
-                                       lease_s=self._lease_s)
+                                       lease_s=self._lease_s, link_tls=self._link_tls)
             except zenoh.ZError as exc:  # zenoh checks every key and value as it is set
                 raise ZenohSetupError(f"zenoh refused the router's configuration: {exc}") from exc
             try:

@@ -9,19 +9,24 @@ start instant, the drift's arithmetic, the plant's arguments) are tested here wi
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import test_multihost as multihost
 
-from hil.host import FleetError, tick_drift
+from hil.host import FleetError, check_tls_link, tick_drift
+from hil.inprocess import run_inprocess
 from runtime.clock import monotonic_ns, monotonic_of_wall_ns, sleep_until_ns, wall_clock_ns
+from runtime.deployment import DeploymentError, HostSpec, parse_deployment
 from runtime.fleet_start import START_MARGIN_S, fleet_start
 from runtime.rigargs import RigArgs, parse_rig_args
 from runtime.scenario import load_scenario
-from runtime.zenoh_setup import ZenohRouter, open_client
+from runtime.truth_csv import read_truth_csv
+from runtime.zenoh_setup import TlsFiles, ZenohRouter, free_loopback_port, open_client
 from tools.netns import Namespaces
 
 two_hosts = multihost.two_hosts  # the fixture: namespaces a and b, joined, removed afterwards
@@ -158,3 +163,271 @@ def test_a_real_time_fleet_over_two_hosts_starts_together_and_says_how_far_their
     # the verdict of real time judged the fleet's figures (the worst host's for the plant)
     assert summary["timing_verdict"]["applicable"] is True
     assert plant["tick_lateness_us"]["p99_us"] == max(plant["hosts"][h]["tick_lateness_us"]["p99_us"] for h in "ab")
+
+
+# --------------------------------------------------------------------------- TLS between the routers
+
+def _openssl(directory: Path, *args: str) -> None:
+    subprocess.run(["openssl", *args], cwd=directory, check=True, capture_output=True, timeout=60)
+
+
+def _make_ca(directory: Path, name: str) -> Path:
+    """A CA ``name.pem`` / ``name.key`` in ``directory``, as the README's commands make it."""
+    directory.mkdir(parents=True, exist_ok=True)
+    _openssl(directory, "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+             "-keyout", f"{name}.key", "-out", f"{name}.pem", "-days", "2", "-subj", f"/CN={name}",
+             "-addext", "basicConstraints=critical,CA:TRUE", "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    return directory / f"{name}.pem"
+
+
+def _make_host_certificate(directory: Path, ca: Path, name: str, address: str) -> tuple[Path, Path]:
+    """Host ``name``'s certificate (``IP:address`` its subject alternative name, for a router that listens and
+    connects) and key (mode 0600), signed by the CA ``ca`` (its key beside it), as the README's commands."""
+    (directory / f"{name}.ext").write_text(f"subjectAltName=IP:{address}\nbasicConstraints=CA:FALSE\n"
+                                           "keyUsage=critical,digitalSignature\n"
+                                           "extendedKeyUsage=serverAuth,clientAuth\n")
+    _openssl(directory, "req", "-new", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+             "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={name}")
+    _openssl(directory, "x509", "-req", "-in", f"{name}.csr", "-CA", str(ca), "-CAkey", str(ca.with_suffix(".key")),
+             "-set_serial", str(time.monotonic_ns()), "-days", "2", "-out", f"{name}.pem", "-extfile", f"{name}.ext")
+    (directory / f"{name}.key").chmod(0o600)
+    return directory / f"{name}.pem", directory / f"{name}.key"
+
+
+needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None,
+                                   reason="needs the openssl command to make the test certificates")
+
+
+def _tls_section(mutual: bool, names: tuple[str, ...] = ("a", "b")) -> str:
+    text = f'\n[tls]\nroot_ca_certificate = "pki/ca.pem"\nmutual = {str(mutual).lower()}\n'
+    for name in names:
+        text += f'\n[tls.hosts.{name}]\ncertificate = "pki/{name}.pem"\nprivate_key = "pki/{name}.key"\n'
+    return text
+
+
+TLS_GOOD = """
+[[hosts]]
+name = "a"
+address = "10.0.0.1"
+robots = [0, 1, 2]
+coordinator = true
+
+[[hosts]]
+name = "b"
+address = "10.0.0.2"
+robots = [3, 4]
+""" + _tls_section(mutual=True)
+
+
+def test_a_tls_section_gives_each_host_its_files_and_tls_endpoints(tmp_path: Path) -> None:
+    deployment = parse_deployment(TLS_GOOD, "deploy", tmp_path)
+    a, b = deployment.hosts
+    assert (a.endpoint, b.endpoint) == ("tls/10.0.0.1:7447", "tls/10.0.0.2:7447")
+    assert deployment.tls_of("b") == TlsFiles(root_ca_certificate=tmp_path / "pki" / "ca.pem",
+                                               certificate=tmp_path / "pki" / "b.pem",
+                                               private_key=tmp_path / "pki" / "b.key", mutual=True)
+    plain = parse_deployment(TLS_GOOD[:TLS_GOOD.index("\n[tls]")])
+    assert plain.tls is None and plain.tls_of("b") is None and plain.hosts[1].endpoint == "tcp/10.0.0.2:7447"
+    plain.check_tls_files("b")  # nothing to check
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (('root_ca_certificate = "pki/ca.pem"\n', ""), r"missing deployment key 'tls.root_ca_certificate'"),
+    (('root_ca_certificate = "pki/ca.pem"', "root_ca_certificate = 1"),
+     r"'tls.root_ca_certificate' must be a file name; got 1"),
+    (("mutual = true", 'mutual = "yes"'), r"'tls.mutual' must be true or false; got 'yes'"),
+    (("mutual = true", "mutal = true"), r"unknown deployment key 'tls.mutal' \(known: root_ca_certificate, mutual"),
+    (("[tls.hosts.b]", "[tls.hosts.c]"), r"'tls.hosts.c': no host 'c' in 'hosts' \(hosts: a, b\)"),
+    (('private_key = "pki/b.key"', 'key = "pki/b.key"'), r"unknown deployment key 'tls.hosts.b.key'"),
+    (('certificate = "pki/b.pem"\n', ""), r"missing deployment key 'tls.hosts.b.certificate'"),
+    (('private_key = "pki/b.key"', 'private_key = ""'), r"'tls.hosts.b.private_key' must be a file name"),
+])
+def test_a_bad_tls_section_is_one_line_naming_the_key(change: tuple[str, str], message: str) -> None:
+    text = TLS_GOOD.replace(*change, 1)
+    assert text != TLS_GOOD
+    with pytest.raises(DeploymentError, match=message) as caught:
+        parse_deployment(text, "deploy")
+    assert "\n" not in str(caught.value)
+    with pytest.raises(DeploymentError, match=r"missing deployment key 'tls.hosts.b' \(host b's certificate"):
+        parse_deployment(TLS_GOOD[:TLS_GOOD.index("\n[tls.hosts.b]")], "deploy")
+    with pytest.raises(DeploymentError, match=r"'tls.hosts' must be a table of one table per host"):
+        parse_deployment(TLS_GOOD[:TLS_GOOD.index("\n[tls.hosts.a]")], "deploy")
+
+
+@needs_openssl
+def test_each_hosts_tls_files_are_checked_on_that_host_naming_the_key(tmp_path: Path) -> None:
+    pki = tmp_path / "pki"
+    ca = _make_ca(pki, "ca")
+    _make_host_certificate(pki, ca, "b", "10.0.0.2")
+    deployment = parse_deployment(TLS_GOOD, "deploy", tmp_path)
+    deployment.check_tls_files("b")  # b's files are all there
+    with pytest.raises(DeploymentError, match=r"^deployment key 'tls.hosts.a.certificate': cannot read .*a.pem"):
+        deployment.check_tls_files("a")  # a's are on host a only
+    (pki / "b.key").chmod(0o644)
+    with pytest.raises(DeploymentError, match=r"'tls.hosts.b.private_key': .*b.key is open to others \(mode "
+                                              r"0644\); make it readable by its owner only \(chmod 600\)"):
+        deployment.check_tls_files("b")
+    (pki / "b.key").chmod(0o600)
+    (pki / "b.pem").write_text("not a certificate\n")
+    with pytest.raises(DeploymentError, match=r"'tls.hosts.b.certificate': .*b.pem holds no PEM certificate"):
+        deployment.check_tls_files("b")
+
+
+def _crosses(tls_a: TlsFiles, tls_b: TlsFiles, wait_s: float) -> bool:
+    """Whether a put on router a's loopback reaches a subscriber on router b's within ``wait_s``, b's router
+    connecting to a's over TLS on loopback, each with its files."""
+    port = free_loopback_port()
+    got: list[bytes] = []
+    with ZenohRouter(listen_also=[f"tls/127.0.0.1:{port}"], link_tls=tls_a) as a, \
+            ZenohRouter(connect=[f"tls/127.0.0.1:{port}"], link_tls=tls_b) as b, \
+            open_client(a.port) as sender, open_client(b.port) as receiver:
+        subscriber = receiver.declare_subscriber("formation/v1/test/tls", lambda sample: got.append(
+            sample.payload.to_bytes()))
+        deadline = time.monotonic() + wait_s
+        while not got and time.monotonic() < deadline:
+            sender.put("formation/v1/test/tls", b"over the TLS link")  # until b's router has linked
+            time.sleep(0.1)
+        subscriber.undeclare()
+    return got[:1] == [b"over the TLS link"]
+
+
+@needs_openssl
+def test_routers_linked_over_tls_on_loopback_exchange_and_a_refused_link_is_told_why(tmp_path: Path) -> None:
+    ca, other = _make_ca(tmp_path, "ca"), _make_ca(tmp_path / "other", "other-ca")
+    files = {name: _make_host_certificate(tmp_path, ca, name, "127.0.0.1") for name in ("a", "b")}
+    stranger = _make_host_certificate(tmp_path / "other", other, "b", "127.0.0.1")
+    tls = {name: TlsFiles(ca, *files[name], mutual=True) for name in files}
+    assert _crosses(tls["a"], tls["b"], 10.0)  # the control: the CA signed both
+    port = free_loopback_port()
+    a_spec = HostSpec("a", "127.0.0.1", (0,), port, protocol="tls")
+    refused = {  # b's files that do not fit a's, and what b's agent is told before its router links
+        "a certificate of another CA, mutual": (TlsFiles(ca, *stranger, mutual=True),
+                                                "refused the TLS link and our certificate .*other/b.pem: "),
+        "another CA's root, not mutual": (TlsFiles(other, *stranger),
+                                          "its certificate does not verify against .*other-ca.pem for the address "
+                                          "127.0.0.1: "),
+    }
+    with ZenohRouter(listen_also=[f"tls/127.0.0.1:{port}"], link_tls=tls["a"]):
+        check_tls_link(a_spec, tls["b"], time.monotonic() + 5)  # accepted
+        for what, (theirs, message) in refused.items():
+            with pytest.raises(FleetError, match=f"^host a \\(tls/127.0.0.1:{port}\\):? {message}") as caught:
+                check_tls_link(a_spec, theirs, time.monotonic() + 5)
+                pytest.fail(what)
+            assert "\n" not in str(caught.value)
+    for what, (theirs, _) in refused.items():  # and zenoh refuses the same links itself
+        mutual = theirs.mutual
+        assert not _crosses(TlsFiles(ca, *files["a"], mutual=mutual), theirs, 3.0), what
+    with pytest.raises(ValueError, match="needs the root CA certificate"):
+        ZenohRouter(link_tls=TlsFiles(None, *files["a"])).open()
+
+
+def _pki_for(hosts: Namespaces, directory: Path, ca_name: str = "ca") -> Path:
+    """``directory/pki``: a CA (``ca.pem`` whatever ``ca_name`` it is made with) and hosts a's and b's
+    certificates for their namespaces' addresses."""
+    pki = directory / "pki"
+    ca = _make_ca(pki, ca_name)
+    if ca.name != "ca.pem":
+        ca = ca.rename(pki / "ca.pem")
+        ca.with_name(f"{ca_name}.key").rename(pki / "ca.key")
+    for name, address in zip("ab", hosts.addresses, strict=True):
+        _make_host_certificate(pki, ca, name, address)
+    return pki
+
+
+@needs_netns
+@needs_openssl
+def test_a_fleet_over_mutual_tls_between_its_routers_gives_the_in_process_truth_bit_for_bit(
+        two_hosts: Namespaces, tmp_path: Path) -> None:
+    _pki_for(two_hosts, tmp_path)
+    deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), 1.0)
+    deployment.write_text(deployment.read_text() + _tls_section(mutual=True))
+    counts = tmp_path / "sniffed.json"
+    sniffer = _sniff(two_hosts, counts)
+    codes, logs = _run_both(two_hosts, deployment, tmp_path)
+    assert codes == {"a": 0, "b": 0}, logs
+    for name in "ab":
+        assert "hosts a, b linked over mutual TLS" in logs[name], logs[name]
+    _, fleet = read_truth_csv(tmp_path / "a" / "truth.csv")
+    reference = run_inprocess(load_scenario().with_overrides(duration_s=1.0), progress=False)
+    assert np.array_equal(fleet, reference.truth)  # bit for bit, as over TCP
+    # what crossed the veth: TLS records, and no key expression in the clear (the same count over TCP, run
+    # by hand: 86 key expressions in 1 s, no TLS record; zenoh sends a key once, then its number)
+    sniffer.terminate()
+    assert sniffer.wait(timeout=30) == 0
+    seen = json.loads(counts.read_text())
+    assert seen["frames"] > 200 and seen["tls_records"] > 100, seen  # 576 and 405 seen here
+    assert seen["plaintext_keys"] == 0, seen
+    assert not two_hosts.pids_inside()
+
+
+_SNIFFER = """
+import json, signal, socket, sys
+veth, out = sys.argv[1], sys.argv[2]
+counts = {"frames": 0, "bytes": 0, "tls_records": 0, "plaintext_keys": 0}
+def stop(*_):
+    open(out, "w").write(json.dumps(counts))
+    sys.exit(0)
+signal.signal(signal.SIGTERM, stop)
+sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(3))  # ETH_P_ALL, this veth only
+sock.bind((veth, 0))
+print("sniffing", flush=True)
+while True:
+    frame = sock.recv(65536)
+    counts["frames"] += 1
+    counts["bytes"] += len(frame)
+    counts["tls_records"] += frame.count(bytes([0x17, 0x03, 0x03]))  # TLS application data records
+    counts["plaintext_keys"] += frame.count(b"formation/v1")
+"""
+
+
+def _sniff(hosts: Namespaces, out: Path) -> subprocess.Popen[bytes]:
+    """A packet counter on host a's veth end, in its namespace (stopped by SIGTERM, or with the namespaces)."""
+    script = out.with_suffix(".py")
+    script.write_text(_SNIFFER)
+    log = out.with_suffix(".log")
+    sniffer = hosts.start(hosts.names[0], [str(script), hosts.veths[0], str(out)], log)
+    deadline = time.monotonic() + 20
+    while "sniffing" not in log.read_text():
+        assert sniffer.poll() is None and time.monotonic() < deadline, log.read_text()
+        time.sleep(0.05)
+    return sniffer
+
+
+@needs_netns
+@needs_openssl
+@pytest.mark.parametrize("case", ["a certificate of another CA, mutual", "another CA's root, not mutual"])
+def test_a_host_whose_certificate_does_not_fit_is_refused_and_its_agent_says_why(
+        two_hosts: Namespaces, tmp_path: Path, case: str) -> None:
+    """Each host has its own copy of the deployment and its own pki/ beside it, as on real machines; b's
+    certificate (and, in the second case, the CA it trusts) are another CA's."""
+    mutual = case.endswith(", mutual")
+    for host in "ab":
+        (tmp_path / host).mkdir()
+        _deployment(tmp_path / host, two_hosts, ([0, 1, 2], [3, 4]), 1.0)
+    _pki_for(two_hosts, tmp_path / "a")
+    good_ca = tmp_path / "a" / "pki" / "ca.pem"
+    _pki_for(two_hosts, tmp_path / "b", "other-ca")
+    if mutual:
+        shutil.copy(good_ca, tmp_path / "b" / "pki" / "ca.pem")  # b trusts the right CA; its certificate is not its
+    for host in "ab":
+        deployment = tmp_path / host / "deployment.toml"
+        deployment.write_text(deployment.read_text() + _tls_section(mutual=mutual))
+    a = _start(two_hosts, "a", tmp_path / "a" / "deployment.toml", tmp_path / "a")
+    b = _start(two_hosts, "b", tmp_path / "b" / "deployment.toml", tmp_path / "b")
+    code_b = b.wait(timeout=120)
+    log_b = (tmp_path / "b" / "b.log").read_text(errors="replace")
+    address_a = two_hosts.addresses[0]
+    expected = (f" refused the TLS link and our certificate {tmp_path / 'b' / 'pki' / 'b.pem'}: TLSV1_ALERT_UNKNOWN_CA"
+                if mutual else
+                f": its certificate does not verify against {tmp_path / 'b' / 'pki' / 'ca.pem'} for the address "
+                f"{address_a}: unable to get local issuer certificate")
+    assert code_b == 3, log_b
+    assert f"formation-sil host b: host a (tls/{address_a}:7447){expected}" in log_b, log_b
+    assert not two_hosts.pids(two_hosts.names[1])  # nothing of b's left: it started nothing
+    assert not (tmp_path / "b" / "b" / "truth.csv").exists()
+    # a never heard of b (its router refused the link, or b never made one): it waits for b, and is stopped
+    assert a.poll() is None
+    a.terminate()
+    assert a.wait(timeout=30) == 128 + 15
+    assert "linked" not in (tmp_path / "a" / "a.log").read_text(errors="replace")
+    assert not two_hosts.pids_inside()
