@@ -145,7 +145,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_host(args: argparse.Namespace) -> int:
     from hil.host import fleet_scenario, main_host
-    from hil.launcher import RigSetupError, use_kernel_can
+    from hil.launcher import RigSetupError, check_rt_policy, use_kernel_can
     from runtime.deployment import DeploymentError, load_deployment
 
     try:
@@ -154,13 +154,14 @@ def _cmd_host(args: argparse.Namespace) -> int:
         scenario = fleet_scenario(deployment)
         deployment.check_tls_files(spec.name)
         use_kernel_can(args.can, scenario.robot_count, spec.robots)
+        check_rt_policy(args.rt_policy)  # refused: one line, exit 2, nothing started
     except (DeploymentError, RigSetupError) as exc:
         raise UsageError(str(exc)) from None
     out = Path(args.out) if args.out else Path("runs") / (
         f"{scenario.name}-fleet-{spec.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     _prepare_out(out, args.force)
     return main_host(deployment, spec.name, out, progress=not args.quiet, can=args.can, no_plots=args.no_plots,
-                     mode=args.mode)
+                     mode=args.mode, rt_policy=args.rt_policy)
 
 
 def _seeded(scenario: Scenario, start: int, count: int, kinds: list[ControllerKind]) -> list[Scenario]:
@@ -298,6 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="lockstep (deterministic, the default) or realtime (each host's plant on its own clock "
                            "from one start instant on the wall clock: the hosts' clocks must be synchronised, NTP "
                            "or PTP); the same on every host")
+    host.add_argument("--rt-policy", choices=["none", "fifo", "fifo-rig"], default="none",
+                      help="this host's scheduling, as formation-sil run's (fifo-rig: its CAN medium and plant "
+                           "under SCHED_FIFO, each on a CPU of its own; fifo: its firmware too); exits 2 where not "
+                           "permitted. Default none")
     host.add_argument("--can", choices=["auto", "medium", "socketcan"], default="auto",
                       help="this host's CAN buses: kernel vcanK of its robots if present (auto), the medium, or "
                            "socketcan")

@@ -67,6 +67,7 @@ from hil.launcher import RigError, RigOutcome, collect_timing, run_rig
 from plant.simulator import truth_columns
 from protocols.fleet import (
     file_path_of,
+    host_clock_key,
     host_file_key,
     host_files_key,
     host_present_key,
@@ -74,6 +75,7 @@ from protocols.fleet import (
     host_result_key,
     parse_host_present_key,
 )
+from runtime.clock import wall_clock_ns
 from runtime.deployment import Deployment, DeploymentError, HostSpec
 from runtime.rigargs import COMMAND_TIMEOUT_S
 from runtime.scenario import Scenario, load_scenario
@@ -83,6 +85,7 @@ from runtime.zenoh_setup import TlsFiles, ZenohRouter
 HOSTS_TIMEOUT_S = 60.0  # wall: every host's agent up and linked
 COLLECT_TIMEOUT_S = 120.0  # wall: every other host's result, after ours
 FILE_QUERY_TIMEOUT_S = 60.0
+CLOCK_PROBES = 16  # real time: exchanges per comparison of a host's wall clock with the coordinator's
 TLS_REFUSAL_WAIT_S = 1.0  # mutual TLS: how long after its handshake a router has to refuse our certificate
 _SERVED = ("truth.csv", "scenario.toml", "can", "timing", "trace", "logs", "mavlink")
 # per-robot entries of timing/plant.json, in the order of its "robots"
@@ -198,7 +201,8 @@ def _worst(values: Sequence[Any]) -> float | None:
     return max(numbers) if numbers else None
 
 
-def tick_drift(stamps: dict[str, dict[str, Any]], reference: str) -> dict[str, Any]:
+def tick_drift(stamps: dict[str, dict[str, Any]], reference: str,
+               clocks: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """How far each host's ticks were from ``reference``'s (the coordinator's), from each host's
     ``timing/plant_ticks.json`` (``{"start_wall_ns", "period_ns", "stride", "wall_ns": [...]}``: the wall
     time, CLOCK_REALTIME, at which its plant started every ``stride``-th tick).
@@ -212,7 +216,11 @@ def tick_drift(stamps: dict[str, dict[str, Any]], reference: str) -> dict[str, A
     ``start + k * period`` (``p50_us``, ``p99_us``, ``max_us``). On one machine the clocks are the
     same and what remains is each plant's wake-up lateness; between machines, the offset of their
     synchronised wall clocks adds to it (NTP: tens of microseconds to milliseconds; PTP: below a
-    microsecond).
+    microsecond), which the stamps cannot show (each host is on time on its own clock). ``clocks``
+    (:func:`clock_offset` of each host against the reference, ``{"before": ..., "after": ...}`` the run)
+    shows it: each host's ``clock_offset_us`` (``before``, ``after``) and ``mean_on_reference_clock_us``,
+    the mean offset of its ticks as the reference's clock sees them (``mean_us`` less the clock offset,
+    the mean of before and after), within half the exchanges' round trip.
 
     Raises
     ------
@@ -252,8 +260,48 @@ def tick_drift(stamps: dict[str, dict[str, Any]], reference: str) -> dict[str, A
                        "mean_us": float(offset.mean()) / 1e3 if n else None,
                        "first_us": float(offset[0]) / 1e3 if n else None,
                        "last_us": float(offset[-1]) / 1e3 if n else None}
+        probes = (clocks or {}).get(name)
+        if probes is not None:
+            offsets = [float(p["offset_us"]) for p in probes.values() if p is not None]
+            hosts[name]["clock_offset_us"] = probes
+            hosts[name]["mean_on_reference_clock_us"] = (
+                hosts[name]["mean_us"] - sum(offsets) / len(offsets) if offsets and n else None)
     return {"clock": "CLOCK_REALTIME", "reference": reference, "stride": stride, "hosts": hosts,
             "behind_start_us": behind}
+
+
+def clock_offset(exchanges: Sequence[tuple[int, int, int]]) -> dict[str, float]:
+    """Another host's wall clock against ours, as NTP compares them, from exchanges ``(sent_ns, theirs_ns,
+    received_ns)``: our clock when we asked, theirs when it answered, ours when the answer came [ns since
+    the epoch]. The exchange with the shortest round trip gives ``offset_us`` (theirs minus ours,
+    positive: theirs ahead), wrong by at most half its ``round_trip_us`` (if one way took all of it).
+
+    >>> clock_offset([(0, 1_500, 1_000), (10_000, 10_700, 10_400)])
+    {'offset_us': 0.5, 'round_trip_us': 0.4, 'exchanges': 2}
+    """
+    sent, theirs, received = min(exchanges, key=lambda e: e[2] - e[0])
+    return {"offset_us": (theirs - (sent + received) / 2) / 1e3, "round_trip_us": (received - sent) / 1e3,
+            "exchanges": len(exchanges)}
+
+
+def probe_clock(session: zenoh.Session, name: str, exchanges: int = CLOCK_PROBES) -> dict[str, float] | None:
+    """Host ``name``'s wall clock against ours (:func:`clock_offset`) over its agent's clock queryable;
+    None if it never answered."""
+    done: list[tuple[int, int, int]] = []
+    for _ in range(exchanges):
+        sent = wall_clock_ns()
+        for reply in session.get(host_clock_key(name), timeout=2.0):
+            received = wall_clock_ns()
+            if reply.ok is not None:
+                done.append((sent, int(reply.ok.payload.to_bytes()), received))
+                break
+    return clock_offset(done) if done else None
+
+
+def _answer_clock(query: zenoh.Query) -> None:
+    """The clock queryable's callback: one reply, our wall clock now (a reply does not block)."""
+    query.reply(query.key_expr, str(wall_clock_ns()).encode())
+    query.drop()
 
 
 def _magnitudes_us(offset_ns: np.ndarray) -> dict[str, float | None]:
@@ -305,6 +353,9 @@ class HostOutcome:
     failure: str | None = None
     lost_hosts: list[str] = field(default_factory=list)  # hosts that left while the run was on
     run_dir: Path | None = None
+    # the coordinator in real time: each other host's wall clock against its own (clock_offset), before
+    # and after the run
+    clocks: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 def _wait_for_hosts(presence: HostPresence, deployment: Deployment, digest: str, timeout_s: float) -> None:
@@ -477,11 +528,12 @@ def _collect(session: zenoh.Session, presence: HostPresence, deployment: Deploym
 
 
 def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path,
-                          mode: str = "lockstep") -> RunRecord:
+                          mode: str = "lockstep", clocks: dict[str, dict[str, Any]] | None = None) -> RunRecord:
     """From ``out/hosts/NAME/`` (each host's run directory), the fleet's: ``truth.csv`` merged by tick,
     ``can/`` (every bus's log; the buses' statistics merged), ``timing/`` (every robot's, the plant's
-    merged, ``hosts/NAME/plant.json``; in real time with the hosts' tick drift, :func:`tick_drift`),
-    ``trace/``, ``mavlink/NAME/``. Returns the run's record.
+    merged, ``hosts/NAME/plant.json``; in real time with the hosts' tick drift, :func:`tick_drift`, and
+    ``clocks``, each host's wall clock against the coordinator's), ``trace/``, ``mavlink/NAME/``.
+    Returns the run's record.
 
     Raises
     ------
@@ -525,7 +577,7 @@ def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path,
             missing = [h.name for h in deployment.hosts if h.name not in stamps]
             if missing:
                 raise FleetError(f"host(s) {', '.join(missing)} recorded no tick stamps (timing/plant_ticks.json)")
-            merged["drift"] = tick_drift(stamps, deployment.coordinator.name)
+            merged["drift"] = tick_drift(stamps, deployment.coordinator.name, clocks)
         (out / "timing" / "plant.json").write_text(json.dumps(merged, indent=2) + "\n")
     timing = collect_timing(out, scenario)
     timing["hosts"] = {h.name: {"address": h.address, "robots": list(h.robots)} for h in deployment.hosts}
@@ -535,10 +587,10 @@ def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path,
 
 def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "lockstep", progress: bool = True,
              can: str = "auto", hosts_timeout_s: float = HOSTS_TIMEOUT_S,
-             collect_timeout_s: float = COLLECT_TIMEOUT_S) -> HostOutcome:
+             collect_timeout_s: float = COLLECT_TIMEOUT_S, rt_policy: str = "none") -> HostOutcome:
     """Host ``name``'s part of a fleet run in ``mode`` (``lockstep`` or ``realtime``; see the module
     docstring). ``out``: this host's run directory; on the coordinator the fleet's, with this host's
-    own in ``out/hosts/NAME``.
+    own in ``out/hosts/NAME``. ``rt_policy``: this host's scheduling, as ``run_rig``'s.
 
     Raises
     ------
@@ -568,13 +620,17 @@ def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "locks
                          lease_s=deployment.lease_s, link_tls=tls)
     with router:
         session = router.session
+        clock = session.declare_queryable(host_clock_key(name), _answer_clock)  # before our presence
         token = session.liveliness().declare_token(host_present_key(name, digest))
         presence = HostPresence(session)
+        clocks: dict[str, dict[str, Any]] = {}
         try:
             _wait_for_hosts(presence, deployment, digest, hosts_timeout_s)
             over = "TCP" if tls is None else "mutual TLS" if tls.mutual else "TLS"
             print(f"formation-sil host {name}: hosts {', '.join(h.name for h in deployment.hosts)} linked over "
                   f"{over}; robots {', '.join(map(str, spec.robots))} here", file=sys.stderr, flush=True)
+            if spec.coordinator and mode == "realtime":
+                _probe_clocks(session, deployment, spec, clocks, "before")
             stop = threading.Event()
             watcher = threading.Thread(target=_watch_hosts, args=(presence, stop, deployment), daemon=True)
             watcher.start()
@@ -583,11 +639,13 @@ def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "locks
                               router=router, zenoh_security=False,
                               command_timeout_s=host_command_timeout_s(deployment.lease_s),
                               fleet_start=None if mode == "lockstep" else
-                              "announce" if spec.coordinator else "follow")
+                              "announce" if spec.coordinator else "follow", rt_policy=rt_policy)
             finally:
                 stop.set()
                 watcher.join()
-            outcome = HostOutcome(rig, rig.failure, lost_hosts=list(presence.left), run_dir=host_dir)
+            if spec.coordinator and mode == "realtime":
+                _probe_clocks(session, deployment, spec, clocks, "after", skip=presence.left)
+            outcome = HostOutcome(rig, rig.failure, lost_hosts=list(presence.left), run_dir=host_dir, clocks=clocks)
             if outcome.lost_hosts and outcome.failure is None:
                 outcome.failure = "host(s) {} left during the run".format(", ".join(
                     f"{n} ({deployment.host(n).endpoint})" for n in outcome.lost_hosts))
@@ -615,16 +673,25 @@ def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "locks
         finally:
             presence.close()
             token.undeclare()
+            clock.undeclare()
+
+
+def _probe_clocks(session: zenoh.Session, deployment: Deployment, spec: HostSpec, into: dict[str, dict[str, Any]],
+                  when: str, skip: Sequence[str] = ()) -> None:
+    """The coordinator: each other host's wall clock against ours, into ``into[NAME][when]``."""
+    for host in deployment.hosts:
+        if host.name != spec.name and host.name not in skip:
+            into.setdefault(host.name, {})[when] = probe_clock(session, host.name)
 
 
 def main_host(deployment: Deployment, name: str, out: Path, *, progress: bool, can: str,
-              no_plots: bool, mode: str = "lockstep") -> int:
+              no_plots: bool, mode: str = "lockstep", rt_policy: str = "none") -> int:
     """``formation-sil host``: run, then on the coordinator write the fleet's run directory; the exit
     status (0, 3 a failure naming the host or process; 128 + signal)."""
     from hil.rundir import report_text, write_run_directory
 
     try:
-        outcome = run_host(deployment, name, out, mode=mode, progress=progress, can=can)
+        outcome = run_host(deployment, name, out, mode=mode, progress=progress, can=can, rt_policy=rt_policy)
     except (FleetError, RigError) as exc:
         print(f"formation-sil host {name}: {exc}", file=sys.stderr)
         return 3
@@ -635,7 +702,7 @@ def main_host(deployment: Deployment, name: str, out: Path, *, progress: bool, c
     spec = deployment.host(name)
     if spec.coordinator and outcome.failure is None:
         try:
-            record = write_fleet_directory(deployment, fleet_scenario(deployment), out, mode)
+            record = write_fleet_directory(deployment, fleet_scenario(deployment), out, mode, outcome.clocks)
         except (FleetError, RunDirectoryError, DeploymentError) as exc:
             print(f"formation-sil host {name}: the hosts' results do not merge: {exc}", file=sys.stderr)
             return 3

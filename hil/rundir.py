@@ -415,17 +415,30 @@ def _drift_lines(drift: object) -> list[str]:
     which = "every tick" if stride == 1 else f"one tick in {stride}"
     lines = ["", f"Hosts' ticks on the wall clock ({drift.get('clock')}, {which}) against the coordinator "
                  f"{drift.get('reference')}'s:", "",
-             "| host | ticks compared | offset p50/p99/max [us] | mean / first / last [us] |",
-             "|---|---|---|---|"]
+             "| host | ticks compared | offset p50/p99/max [us] | mean / first / last [us] "
+             "| its wall clock ahead by, before / after [us] (round trip) | mean on the coordinator's clock [us] |",
+             "|---|---|---|---|---|---|"]
     for name, d in (drift.get("hosts") or {}).items():
         lines.append(f"| {name} | {d.get('ticks_compared')} | {_us(d, 'p50_us')}/{_us(d, 'p99_us')}/"
                      f"{_us(d, 'max_us')} | {_signed(d.get('mean_us'))} / {_signed(d.get('first_us'))} / "
-                     f"{_signed(d.get('last_us'))} |")
+                     f"{_signed(d.get('last_us'))} | {_clock(d.get('clock_offset_us'))} "
+                     f"| {_signed(d.get('mean_on_reference_clock_us'))} |")
     behind = drift.get("behind_start_us") or {}
     if behind:
         lines += ["", "Behind the common start grid (start + k T) p50/p99/max [us]: " + "; ".join(
             f"{name} {_us(b, 'p50_us')}/{_us(b, 'p99_us')}/{_us(b, 'max_us')}" for name, b in behind.items()) + "."]
     return lines
+
+
+def _clock(probes: object) -> str:
+    """``before / after (round trip)`` of a host's clock comparisons (``hil.host.clock_offset``)."""
+    if not isinstance(probes, dict):
+        return "-"
+    done = [p for p in (probes.get("before"), probes.get("after")) if isinstance(p, dict)]
+    offsets = " / ".join(_signed(p.get("offset_us")) if isinstance(p, dict) else "-"
+                         for p in (probes.get("before"), probes.get("after")))
+    trip = max((float(p["round_trip_us"]) for p in done), default=None)
+    return offsets + ("" if trip is None else f" ({trip:.0f})")
 
 
 def _signed(value: object) -> str:

@@ -8,6 +8,9 @@
   is UTF-8 JSON ``{"ended": ..., "failure": ..., "ticks": ...}``.
 - ``formation/v1/fleet/host/<name>/file/<path>``: a queryable over its run directory (``.../file/**``):
   one reply per file, the key naming its path in the directory (``can/vcan0.log``), the payload its bytes.
+- ``formation/v1/fleet/host/<name>/clock``: a queryable, declared by every host's agent while it runs: the
+  reply is host ``name``'s wall clock (CLOCK_REALTIME) when it answered, ns since the epoch, as decimal
+  UTF-8 (the coordinator compares the hosts' clocks with it, as NTP does: ``hil.host.probe_clock``).
 - ``formation/v1/fleet/start/<wall_ns>``: real time only, a liveliness token held by the coordinator's
   plant for the whole run: the fleet's tick 0 is at ``wall_ns`` nanoseconds since the Unix epoch on
   CLOCK_REALTIME (``time.time_ns()``), the one clock that hosts share (through NTP or PTP on real
@@ -79,6 +82,15 @@ def host_result_key(name: str) -> str:
     'formation/v1/fleet/host/a/result'
     """
     return f"{_FLEET}/{_name(name)}/result"
+
+
+def host_clock_key(name: str) -> str:
+    """Host ``name``'s wall clock, a queryable.
+
+    >>> host_clock_key("b")
+    'formation/v1/fleet/host/b/clock'
+    """
+    return f"{_FLEET}/{_name(name)}/clock"
 
 
 def host_files_key(name: str) -> str:

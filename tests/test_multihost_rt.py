@@ -20,6 +20,7 @@ import test_multihost as multihost
 
 from hil.host import FleetError, check_tls_link, tick_drift
 from hil.inprocess import run_inprocess
+from hil.launcher import RigSetupError, check_rt_policy
 from runtime.clock import monotonic_ns, monotonic_of_wall_ns, sleep_until_ns, wall_clock_ns
 from runtime.deployment import DeploymentError, HostSpec, parse_deployment
 from runtime.fleet_start import START_MARGIN_S, fleet_start
@@ -98,12 +99,24 @@ def _run_both(hosts: Namespaces, deployment: Path, tmp_path: Path, *extra: str,
     return codes, {name: (tmp_path / f"{name}.log").read_text(errors="replace") for name in "ab"}
 
 
+def _fifo_refused() -> str | None:
+    try:
+        check_rt_policy("fifo-rig")
+    except RigSetupError as exc:
+        return str(exc)
+    return None
+
+
 @needs_netns
+@pytest.mark.skipif(_fifo_refused() is not None, reason=f"SCHED_FIFO not permitted here: {_fifo_refused()}")
 def test_a_real_time_fleet_over_two_hosts_starts_together_and_says_how_far_their_ticks_drifted(
         two_hosts: Namespaces, tmp_path: Path) -> None:
+    """Each host's medium and plant under SCHED_FIFO (``--rt-policy fifo-rig``): without, on this 2-core
+    machine the plants fell behind the grid by tens to hundreds of ms whenever other work ran, and what
+    the drift showed was that load."""
     duration_s = 2.5
     deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), duration_s)
-    codes, logs = _run_both(two_hosts, deployment, tmp_path, "--mode", "realtime")
+    codes, logs = _run_both(two_hosts, deployment, tmp_path, "--mode", "realtime", "--rt-policy", "fifo-rig")
     assert codes == {"a": 0, "b": 0}, logs
     assert not two_hosts.pids_inside()
     fleet = tmp_path / "a"
@@ -146,17 +159,27 @@ def test_a_real_time_fleet_over_two_hosts_starts_together_and_says_how_far_their
     assert (b["first_us"], b["last_us"], b["mean_us"]) == pytest.approx(
         (offset[0] / 1e3, offset[-1] / 1e3, offset.mean() / 1e3))
     # One machine, one clock: the clocks cannot drift apart, and the hosts' ticks are apart only by how
-    # late each plant started them, which on this 2-core machine is load (the rig's own: two plants and
-    # five firmware in pure Python want about 1.6 cores; and the other work on the machine). So the
-    # bound is the plants' own lateness, tick by tick: tick k of b is no further from tick k of a
-    # than the later of the two was behind the common grid; and at some tick the two started within a
-    # quarter period of each other. A drift that paired tick k with k +- 1 (or mixed up the hosts'
-    # stamps) fails the comparison with the raw stamps above; a host off the announced instant, these.
+    # late each plant started them: tick k of b is no further from tick k of a than the later of the two
+    # was behind the common grid, and at some tick the two started within a quarter period of each other.
     later = np.maximum(behind["a"], behind["b"])
     assert (np.abs(offset) <= later + 5_000).all()
-    assert b["p50_us"] <= np.percentile(later, 50) / 1e3 + 5
     assert np.abs(offset).min() < period_ns / 4
+    # And the bound: each host's plan pins its plant to CPU 0, so on one machine b's plant runs its tick
+    # after a's (the same priority), about one plant tick's work later (0.4 ms at the median here, pure
+    # Python; on two machines each has its own CPU 0). Half a period leaves room for that, and fails a
+    # drift that paired tick k with k +- 1 (2 ms) or a host off the announced instant (ms to s); a drift
+    # that mixed the stamps up fails the comparison with the raw stamps above.
+    assert b["p50_us"] < period_ns / 2e3, b
     assert drift["behind_start_us"]["a"]["max_us"] == pytest.approx(np.abs(stamps["a"] - grid).max() / 1e3)
+    # b's wall clock against a's, compared over the link before and after the run as NTP does: on one
+    # clock, 0 to within half the round trip of the fastest exchange (the only error such a comparison has)
+    clocks = b["clock_offset_us"]
+    assert set(clocks) == {"before", "after"}
+    for probe in clocks.values():
+        assert probe["exchanges"] == 16 and 0 < probe["round_trip_us"] < 100_000, probe
+        assert abs(probe["offset_us"]) <= probe["round_trip_us"] / 2 + 1, probe
+    assert b["mean_on_reference_clock_us"] == pytest.approx(
+        b["mean_us"] - (clocks["before"]["offset_us"] + clocks["after"]["offset_us"]) / 2)
     report = (fleet / "report.md").read_text()
     assert "Hosts' ticks on the wall clock (CLOCK_REALTIME, every tick) against the coordinator a's" in report
     assert f"| b | {ticks} | {b['p50_us']:.0f}/{b['p99_us']:.0f}/{b['max_us']:.0f} |" in report
