@@ -27,7 +27,9 @@ Each host runs an agent (this module) that
    and every robot's timing and trace, the summary and report, and each host's own directory under
    ``hosts/NAME/``; every other host serves its files until the coordinator has left. In real time
    ``timing/plant.json`` says how far each host's ticks were from the coordinator's on the wall
-   clock (:func:`tick_drift`).
+   clock (:func:`tick_drift`). While the run is on, the coordinator shows the fleet's progress
+   (:class:`FleetProgress`); after a host left, it writes what the others ran, flagged partial
+   (:func:`write_partial_summary`).
 
 Zenoh security across hosts: with a ``[tls]`` section in the deployment the routers' links are TLS
 (``tls/ADDRESS:PORT``): a router verifies the certificate of each router it connects to against the
@@ -46,6 +48,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import queue
 import shutil
 import socket
@@ -64,6 +67,8 @@ import zenoh
 from firmware_py.process import NEIGHBOUR_WAIT_S
 from hil.inprocess import RunRecord
 from hil.launcher import RigError, RigOutcome, collect_timing, run_rig
+from hil.metrics import TruthView, pair_kinds
+from hil.progress import Progress
 from plant.simulator import truth_columns
 from protocols.fleet import (
     file_path_of,
@@ -72,8 +77,11 @@ from protocols.fleet import (
     host_files_key,
     host_present_key,
     host_present_key_all,
+    host_progress_key,
+    host_progress_key_all,
     host_result_key,
     parse_host_present_key,
+    parse_host_progress_key,
 )
 from runtime.clock import wall_clock_ns
 from runtime.deployment import Deployment, DeploymentError, HostSpec
@@ -142,10 +150,13 @@ def scenario_digest(scenario: Scenario, mode: str = "lockstep") -> str:
     return hashlib.sha256(f"mode = {mode!r}\n{scenario.to_toml()}".encode()).hexdigest()[:16]
 
 
-def merge_truth(parts: Sequence[tuple[Sequence[int], np.ndarray]], robot_count: int) -> tuple[list[str], np.ndarray]:
+def merge_truth(parts: Sequence[tuple[Sequence[int], np.ndarray]], robot_count: int,
+                robots: Sequence[int] | None = None) -> tuple[list[str], np.ndarray]:
     """One fleet's truth from its hosts': each part is ``(robots, table)``, the table's columns ``t`` then
     those robots' nine (``runtime.truth_csv.subset_truth_columns``). Rows are ticks: the merged table
     has the ticks every host reached; the hosts' time columns must agree there, bit for bit.
+    ``robots``: the fleet's robots the parts hold (a partial fleet, some host's part missing), in the
+    merged table's column order, ``t`` then each one's nine; by default all ``0 .. robot_count - 1``.
 
     Raises
     ------
@@ -158,18 +169,21 @@ def merge_truth(parts: Sequence[tuple[Sequence[int], np.ndarray]], robot_count: 
     >>> cols[:3], t.shape, float(t[0, 1]), float(t[0, 10])
     (['t', 'x0', 'y0'], (1, 19), 9.0, 0.0)
     """
-    placed = [k for robots, _ in parts for k in robots]
-    if sorted(placed) != list(range(robot_count)):
-        raise FleetError(f"the hosts' truths hold robots {sorted(placed)}, not 0..{robot_count - 1} once each")
+    fleet = list(range(robot_count)) if robots is None else sorted(robots)
+    placed = [k for held, _ in parts for k in held]
+    if sorted(placed) != fleet:
+        raise FleetError(f"the hosts' truths hold robots {sorted(placed)}, not {fleet} once each")
     ticks = min(len(table) for _, table in parts)
-    merged = np.empty((ticks, 1 + 9 * robot_count))
+    merged = np.empty((ticks, 1 + 9 * len(fleet)))
     merged[:, 0] = parts[0][1][:ticks, 0]
-    for robots, table in parts:
+    for held, table in parts:
         if not np.array_equal(table[:ticks, 0], merged[:, 0]):
-            raise FleetError(f"the time column of robots {list(robots)}'s truth differs from the others'")
-        for i, k in enumerate(robots):
-            merged[:, 1 + 9 * k:10 + 9 * k] = table[:ticks, 1 + 9 * i:10 + 9 * i]
-    return truth_columns(robot_count), merged
+            raise FleetError(f"the time column of robots {list(held)}'s truth differs from the others'")
+        for i, k in enumerate(held):
+            at = fleet.index(k)
+            merged[:, 1 + 9 * at:10 + 9 * at] = table[:ticks, 1 + 9 * i:10 + 9 * i]
+    columns = truth_columns(robot_count)
+    return [columns[0], *(c for k in fleet for c in columns[1 + 9 * k:10 + 9 * k])], merged
 
 
 def merge_plant_timing(per_host: dict[str, dict[str, Any]], robot_count: int) -> dict[str, Any]:
@@ -345,6 +359,42 @@ class HostPresence:
         self._subscriber.undeclare()
 
 
+class FleetProgress:
+    """The coordinator's progress line over the whole fleet: ``NAME [fleet] 42.0% 1.3/3.0 s simulated ..
+    a 1.3, b 1.2``, the bar at the slowest host still in the run (a host that left stays at its last
+    time, marked ``left``). Its own plant's time comes from :meth:`own`; the others' from their agents'
+    progress puts (a subscriber whose callback only stores the figure)."""
+
+    def __init__(self, session: zenoh.Session, deployment: Deployment, scenario: Scenario, own: str,
+                 left: Sequence[str], enabled: bool) -> None:
+        self.times: dict[str, float] = {}
+        self._names = [h.name for h in deployment.hosts]
+        self._own, self._left = own, left
+        self._bar = Progress(f"{scenario.name} [fleet]", scenario.duration_s, enabled=enabled)
+        self._subscriber = session.declare_subscriber(host_progress_key_all(), self._take)
+
+    def _take(self, sample: zenoh.Sample) -> None:
+        name = parse_host_progress_key(str(sample.key_expr))
+        try:
+            if name is not None and name != self._own:
+                self.times[name] = float(sample.payload.to_bytes())
+        except ValueError:
+            pass
+
+    def own(self, sim_t: float) -> None:
+        """Our plant is at ``sim_t`` [s]: show the fleet."""
+        self.times[self._own] = sim_t
+        running = [n for n in self._names if n not in self._left]
+        slowest = min((self.times.get(n, 0.0) for n in running), default=sim_t)
+        self._bar.update(slowest, ", ".join(
+            f"{n} {self.times[n]:.1f}" + (" left" if n in self._left else "") if n in self.times else f"{n} -"
+            for n in self._names))
+
+    def close(self) -> None:
+        self._bar.close()
+        self._subscriber.undeclare()
+
+
 @dataclass
 class HostOutcome:
     """How a host's part of the run ended."""
@@ -356,6 +406,8 @@ class HostOutcome:
     # the coordinator in real time: each other host's wall clock against its own (clock_offset), before
     # and after the run
     clocks: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # the coordinator, after a host left: the hosts whose parts it collected (a partial fleet directory)
+    partial_hosts: list[str] = field(default_factory=list)
 
 
 def _wait_for_hosts(presence: HostPresence, deployment: Deployment, digest: str, timeout_s: float) -> None:
@@ -491,10 +543,11 @@ def _ask(session: zenoh.Session, key: str, timeout_s: float) -> list[zenoh.Sampl
 
 
 def _collect(session: zenoh.Session, presence: HostPresence, deployment: Deployment, spec: HostSpec,
-             out: Path, timeout_s: float) -> dict[str, dict[str, Any]]:
-    """The coordinator: every other host's result, then its files into ``out/hosts/NAME/``."""
+             out: Path, timeout_s: float, skip: Sequence[str] = ()) -> dict[str, dict[str, Any]]:
+    """The coordinator: every other host's result (but those of ``skip``), then its files into
+    ``out/hosts/NAME/``."""
     results: dict[str, dict[str, Any]] = {}
-    others = [h for h in deployment.hosts if h.name != spec.name]
+    others = [h for h in deployment.hosts if h.name != spec.name and h.name not in skip]
     deadline = time.monotonic() + timeout_s
     while len(results) < len(others):
         presence.poll()
@@ -528,12 +581,14 @@ def _collect(session: zenoh.Session, presence: HostPresence, deployment: Deploym
 
 
 def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path,
-                          mode: str = "lockstep", clocks: dict[str, dict[str, Any]] | None = None) -> RunRecord:
+                          mode: str = "lockstep", clocks: dict[str, dict[str, Any]] | None = None,
+                          hosts: Sequence[str] | None = None) -> RunRecord:
     """From ``out/hosts/NAME/`` (each host's run directory), the fleet's: ``truth.csv`` merged by tick,
     ``can/`` (every bus's log; the buses' statistics merged), ``timing/`` (every robot's, the plant's
     merged, ``hosts/NAME/plant.json``; in real time with the hosts' tick drift, :func:`tick_drift`, and
     ``clocks``, each host's wall clock against the coordinator's), ``trace/``, ``mavlink/NAME/``.
-    Returns the run's record.
+    ``hosts``: only these hosts' parts (a partial fleet: ``truth.csv`` holds their robots' columns only,
+    see :func:`merge_truth`); by default every host's. Returns the run's record.
 
     Raises
     ------
@@ -543,7 +598,8 @@ def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path,
     plants: dict[str, dict[str, Any]] = {}
     stamps: dict[str, dict[str, Any]] = {}
     bus_stats: dict[str, Any] = {}
-    for host in deployment.hosts:
+    included = [h for h in deployment.hosts if hosts is None or h.name in hosts]
+    for host in included:
         src = out / "hosts" / host.name
         _, table = read_truth_csv(src / "truth.csv", robots=host.robots)
         parts.append((host.robots, table))
@@ -565,7 +621,8 @@ def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path,
             if robot_timing.exists():
                 (out / "timing").mkdir(parents=True, exist_ok=True)
                 shutil.copy2(robot_timing, out / "timing" / robot_timing.name)
-    columns, truth = merge_truth(parts, scenario.robot_count)
+    columns, truth = merge_truth(parts, scenario.robot_count,
+                                 None if hosts is None else [k for h in included for k in h.robots])
     write_truth_csv(out / "truth.csv", columns, truth)
     if bus_stats:
         (out / "can").mkdir(parents=True, exist_ok=True)
@@ -574,15 +631,100 @@ def write_fleet_directory(deployment: Deployment, scenario: Scenario, out: Path,
     if plants:
         merged = merge_plant_timing(plants, scenario.robot_count)
         if mode == "realtime":
-            missing = [h.name for h in deployment.hosts if h.name not in stamps]
+            missing = [h.name for h in included if h.name not in stamps]
             if missing:
                 raise FleetError(f"host(s) {', '.join(missing)} recorded no tick stamps (timing/plant_ticks.json)")
             merged["drift"] = tick_drift(stamps, deployment.coordinator.name, clocks)
         (out / "timing" / "plant.json").write_text(json.dumps(merged, indent=2) + "\n")
     timing = collect_timing(out, scenario)
-    timing["hosts"] = {h.name: {"address": h.address, "robots": list(h.robots)} for h in deployment.hosts}
+    timing["hosts"] = {h.name: {"address": h.address, "robots": list(h.robots)} for h in included}
     wall = float(timing["plant"]["wall_s"]) if isinstance(timing.get("plant"), dict) else 0.0
     return RunRecord(scenario=scenario, mode=mode, truth=truth, columns=columns, wall_s=wall, timing=timing)
+
+
+def partial_objectives(scenario: Scenario, robots: Sequence[int], truth: np.ndarray) -> dict[str, Any]:
+    """(i) and (ii) among ``robots`` only, over a partial fleet's truth (columns ``t`` then those robots'
+    nine), by ``hil.metrics``'s definitions: the pairs of those robots that are formation edges or start
+    within ``L_max`` stay within ``(L_min, L_max)``; the others stay beyond ``L_min``. (iii) and the
+    voltage figures are not evaluated (they are the whole fleet's).
+
+    >>> s = load_scenario()
+    >>> row = [0.0] + [0.0] * 9 + [1.0, 0.0] + [0.0] * 7  # robots 0 and 1, 1 m apart, heading 0
+    >>> o = partial_objectives(s, (0, 1), np.array([row]))
+    >>> o["i_connectivity"]["pass"], round(o["i_connectivity"]["worst_margin_m"], 3), o["ii_collision"]["pairs"]
+    (True, 0.7, 0)
+    """
+    fleet = sorted(robots)
+    full = np.zeros((len(truth), 1 + 9 * scenario.robot_count))
+    full[:, 0] = truth[:, 0]
+    for i, k in enumerate(fleet):
+        full[:, 1 + 9 * k:10 + 9 * k] = truth[:, 1 + 9 * i:10 + 9 * i]
+    hx, hy = TruthView.of(full, scenario.robot_count).points(scenario.offset_m)
+    kinds = {pair: kind for pair, kind in pair_kinds(scenario, hx[0], hy[0]).items()
+             if pair[0] in fleet and pair[1] in fleet}
+    margin, closest = math.inf, math.inf
+    bounds = scenario.bounds
+    for (i, j), kind in kinds.items():
+        dist = np.hypot(hx[:, j] - hx[:, i], hy[:, j] - hy[:, i])
+        if kind == "collision":
+            closest = min(closest, float(dist.min()))
+        else:
+            margin = min(margin, float(np.minimum(dist - bounds.l_min_m, bounds.l_max_m - dist).min()))
+    among = f"among robots {', '.join(map(str, fleet))} only (a partial fleet)"
+    connected = sum(k != "collision" for k in kinds.values())
+    return {
+        "i_connectivity": {"pass": margin > 0.0, "evaluated": True, "reason": among,
+                           "worst_margin_m": None if math.isinf(margin) else margin, "pairs": connected},
+        "ii_collision": {"pass": closest > bounds.l_min_m, "evaluated": True, "reason": among,
+                         "min_distance_m": None if math.isinf(closest) else closest,
+                         "pairs": len(kinds) - connected},
+        **{key: {"pass": None, "evaluated": False, "reason": f"not evaluated: {among}"}
+           for key in ("iii_formation", "voltage")},
+    }
+
+
+def write_partial_summary(record: RunRecord, deployment: Deployment, out: Path, hosts: Sequence[str],
+                          failure: str) -> dict[str, Any]:
+    """``summary.json`` and ``report.md`` of a partial fleet directory (:func:`write_fleet_directory` over
+    ``hosts``, the others' parts missing: a host that left), flagged ``"partial"``; returns the summary."""
+    from hil.rundir import package_versions
+
+    scenario = record.scenario
+    robots = [k for h in deployment.hosts if h.name in hosts for k in h.robots]
+    missing = {h.name: {"endpoint": h.endpoint, "robots": list(h.robots)} for h in deployment.hosts
+               if h.name not in hosts}
+    simulated_s = len(record.truth) * scenario.period_ns * 1e-9
+    objectives = partial_objectives(scenario, robots, record.truth)
+    summary = {
+        "scenario": scenario.name, "seed": scenario.seed, "mode": record.mode, "ended": f"failed: {failure}",
+        "partial": {"hosts": list(hosts), "robots": robots, "missing_hosts": missing,
+                    "truth_columns": "t, then the nine of each robot of 'robots' (not every robot's)"},
+        "robots": scenario.robot_count, "duration_s": scenario.duration_s, "simulated_s": simulated_s,
+        "wall_s": record.wall_s, "all_pass": False, "objectives": objectives, "timing": record.timing,
+        "versions": package_versions(),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    (out / "scenario.toml").write_text(scenario.to_toml(), encoding="utf-8")
+    conn, coll = objectives["i_connectivity"], objectives["ii_collision"]
+    verdict = {True: "PASS", False: "FAIL"}
+    lines = [f"# Partial run report: {scenario.name} ({record.mode}, seed {scenario.seed})", "",
+             f"**The run failed ({failure}).** This directory holds what host{'s' if len(hosts) > 1 else ''} "
+             f"{', '.join(hosts)} ran: robots "
+             f"{', '.join(map(str, robots))}, {simulated_s:.3f} s simulated of {scenario.duration_s:g} s; missing "
+             + "; ".join(f"host {n} ({m['endpoint']}, robots {', '.join(map(str, m['robots']))})"
+                         for n, m in missing.items()) + ".", "",
+             "| objective, among these robots | result | figure |", "|---|---|---|",
+             f"| (i) connectivity kept ({conn['pairs']} pairs) | {verdict[conn['pass']]} | worst margin to "
+             f"L_min/L_max {_metres(conn['worst_margin_m'])} |",
+             f"| (ii) no collision ({coll['pairs']} pairs) | {verdict[coll['pass']]} | closest approach "
+             f"{_metres(coll['min_distance_m'])} |",
+             "", "(iii) and the voltage figures are the whole fleet's: not evaluated.", ""]
+    (out / "report.md").write_text("\n".join(lines), encoding="utf-8")
+    return summary
+
+
+def _metres(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f} m"
 
 
 def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "lockstep", progress: bool = True,
@@ -634,15 +776,31 @@ def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "locks
             stop = threading.Event()
             watcher = threading.Thread(target=_watch_hosts, args=(presence, stop, deployment), daemon=True)
             watcher.start()
+            # the coordinator shows the fleet's progress; every other host its own, and tells the coordinator
+            fleet_progress = (FleetProgress(session, deployment, scenario, name, presence.left, progress)
+                              if spec.coordinator else None)
+            publisher = None if spec.coordinator else session.declare_publisher(host_progress_key(name))
+
+            def on_progress(sim_t: float) -> None:
+                if fleet_progress is not None:
+                    fleet_progress.own(sim_t)
+                elif publisher is not None:
+                    publisher.put(f"{sim_t:.3f}".encode())
+
             try:
-                rig = run_rig(scenario, mode, host_dir, progress=progress, can=can, robots=spec.robots,
-                              router=router, zenoh_security=False,
+                rig = run_rig(scenario, mode, host_dir, progress=progress and not spec.coordinator, can=can,
+                              robots=spec.robots, router=router, zenoh_security=False,
                               command_timeout_s=host_command_timeout_s(deployment.lease_s),
                               fleet_start=None if mode == "lockstep" else
-                              "announce" if spec.coordinator else "follow", rt_policy=rt_policy)
+                              "announce" if spec.coordinator else "follow", rt_policy=rt_policy,
+                              on_progress=on_progress)
             finally:
                 stop.set()
                 watcher.join()
+                if fleet_progress is not None:
+                    fleet_progress.close()
+                if publisher is not None:
+                    publisher.undeclare()
             if spec.coordinator and mode == "realtime":
                 _probe_clocks(session, deployment, spec, clocks, "after", skip=presence.left)
             outcome = HostOutcome(rig, rig.failure, lost_hosts=list(presence.left), run_dir=host_dir, clocks=clocks)
@@ -658,6 +816,14 @@ def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "locks
                     failed = {n: r["failure"] for n, r in results.items() if r.get("failure")}
                     if failed:
                         outcome.failure = "; ".join(f"host {n}: {why}" for n, why in failed.items())
+                elif outcome.lost_hosts and rig.record is not None and not rig.interrupted:
+                    # what the hosts still here ran, for a partial fleet directory
+                    try:
+                        _collect(session, presence, deployment, spec, out, collect_timeout_s, skip=outcome.lost_hosts)
+                        outcome.partial_hosts = [h.name for h in deployment.hosts if h.name not in outcome.lost_hosts]
+                    except FleetError as exc:
+                        print(f"formation-sil host {name}: no partial fleet directory: {exc}", file=sys.stderr,
+                              flush=True)
                 outcome.run_dir = out
             else:
                 coordinator = deployment.coordinator.name
@@ -709,6 +875,16 @@ def main_host(deployment: Deployment, name: str, out: Path, *, progress: bool, c
         summary = write_run_directory(record, out, plots=not no_plots, truth_written=True)
         print(report_text(summary))
         print(f"run directory: {out}")
+    elif spec.coordinator and outcome.failure is not None and outcome.partial_hosts:
+        try:
+            record = write_fleet_directory(deployment, fleet_scenario(deployment), out, mode, outcome.clocks,
+                                           hosts=outcome.partial_hosts)
+            write_partial_summary(record, deployment, out, outcome.partial_hosts, outcome.failure)
+            print((out / "report.md").read_text())
+            print(f"partial run directory (hosts {', '.join(outcome.partial_hosts)}): {out}")
+        except (FleetError, RunDirectoryError, DeploymentError) as exc:
+            print(f"formation-sil host {name}: no partial fleet directory: the hosts' results do not merge: {exc}",
+                  file=sys.stderr)
     if outcome.failure is not None:
         print(f"formation-sil host {name}: run failed: {outcome.failure}; this host's part is in "
               f"{outcome.run_dir}", file=sys.stderr)

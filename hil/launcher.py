@@ -237,7 +237,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             on_started: Callable[[RigPorts], None] | None = None,
             ready_timeout_s: float = READY_TIMEOUT_S, command_timeout_s: float = COMMAND_TIMEOUT_S,
             zenoh_security: bool = True, rt_policy: str = "none", robots: Sequence[int] | None = None,
-            router: ZenohRouter | None = None, fleet_start: str | None = None) -> RigOutcome:
+            router: ZenohRouter | None = None, fleet_start: str | None = None,
+            on_progress: Callable[[float], None] | None = None) -> RigOutcome:
     """Run ``scenario`` as separate processes in ``mode`` (lockstep or realtime).
 
     ``can``: ``auto`` (kernel vcan if every ``vcanN`` exists, else the
@@ -263,7 +264,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     Zenoh router, opened by the caller (linked to the other hosts' routers) and left open; the
     run's own security is then off (``zenoh_security`` must be False: the caller's router has none).
     ``fleet_start``, such a host in real time: its plant announces (``"announce"``, the coordinator's)
-    or follows (``"follow"``) the fleet's start instant (``runtime.fleet_start``).
+    or follows (``"follow"``) the fleet's start instant (``runtime.fleet_start``); ``on_progress`` is
+    called with the plant's simulated time [s] at each of its progress lines (a few a second).
     """
     n = scenario.robot_count
     local = list(range(n)) if robots is None else sorted(robots)
@@ -371,7 +373,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                                               for role, s in plan.items()}}
 
                 outcome.failure = _supervise(scenario, plant, firmware, medium_children, lines, progress,
-                                             kill_robot_at, crashes, restart, on_running=observe_scheduling)
+                                             kill_robot_at, crashes, restart, on_running=observe_scheduling,
+                                             on_progress=on_progress)
                 # Its routers (Zenoh, MAVLink) and the supervision, while the rig ran.
                 launcher_cpu_s = time.process_time() - cpu_start
             finally:
@@ -423,7 +426,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
 def _supervise(scenario: Scenario, plant: _Child, firmware: dict[int, _Child], others: list[_Child],
                lines: queue.Queue[str], show: bool, kill_robot_at: tuple[int, float] | None,
                crashes: CrashSchedule | None = None, restart: Callable[[int], _Child] | None = None,
-               on_running: Callable[[], None] | None = None) -> str | None:
+               on_running: Callable[[], None] | None = None,
+               on_progress: Callable[[float], None] | None = None) -> str | None:
     """Follow the plant's progress; end the run when it is done or when a process dies.
 
     A firmware that exits with ``CRASH_EXIT_CODE`` where the scenario injects its crash is no
@@ -450,6 +454,8 @@ def _supervise(scenario: Scenario, plant: _Child, firmware: dict[int, _Child], o
                 on_running()
             started = True
             bar.update(sim_t)
+            if on_progress is not None:
+                on_progress(sim_t)
         elif line in ("DONE", "STOPPED"):
             done = True
         elif line == "EOF":

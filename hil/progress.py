@@ -23,7 +23,8 @@ class Progress:
         self._last = 0.0
         self._tty = self._enabled and self._stream.isatty()
 
-    def update(self, done: float) -> None:
+    def update(self, done: float, detail: str = "") -> None:
+        """Show ``done`` (and ``detail`` after the figures, e.g. each host's share of a fleet)."""
         if not self._enabled:
             return
         now = time.monotonic()
@@ -36,6 +37,8 @@ class Progress:
         pct = 100.0 * done / self._total if self._total else 100.0
         rate = f"  {done / elapsed:.1f}x real time" if self._unit == "s simulated" and elapsed > 0 else ""
         text = f"{self._label} {pct:5.1f}%  {done:.1f}/{self._total:.1f} {self._unit}{rate}"
+        if detail:
+            text += f"  {detail}"
         self._stream.write(("\r" + text) if self._tty else (text + "\n"))
         self._stream.flush()
 

@@ -8,6 +8,8 @@
   is UTF-8 JSON ``{"ended": ..., "failure": ..., "ticks": ...}``.
 - ``formation/v1/fleet/host/<name>/file/<path>``: a queryable over its run directory (``.../file/**``):
   one reply per file, the key naming its path in the directory (``can/vcan0.log``), the payload its bytes.
+- ``formation/v1/fleet/host/<name>/progress``: puts by host ``name``'s agent while its rig runs, a few a
+  second: its plant's simulated time [s], as decimal UTF-8 (the coordinator shows the fleet's progress).
 - ``formation/v1/fleet/host/<name>/clock``: a queryable, declared by every host's agent while it runs: the
   reply is host ``name``'s wall clock (CLOCK_REALTIME) when it answered, ns since the epoch, as decimal
   UTF-8 (the coordinator compares the hosts' clocks with it, as NTP does: ``hil.host.probe_clock``).
@@ -82,6 +84,36 @@ def host_result_key(name: str) -> str:
     'formation/v1/fleet/host/a/result'
     """
     return f"{_FLEET}/{_name(name)}/result"
+
+
+def host_progress_key(name: str) -> str:
+    """Host ``name``'s progress: its plant's simulated time.
+
+    >>> host_progress_key("b")
+    'formation/v1/fleet/host/b/progress'
+    """
+    return f"{_FLEET}/{_name(name)}/progress"
+
+
+def host_progress_key_all() -> str:
+    """Every host's progress.
+
+    >>> host_progress_key_all()
+    'formation/v1/fleet/host/*/progress'
+    """
+    return f"{_FLEET}/*/progress"
+
+
+def parse_host_progress_key(key: str) -> str | None:
+    """The host name of a progress key, None for any other key.
+
+    >>> parse_host_progress_key("formation/v1/fleet/host/b-2/progress"), parse_host_progress_key("x/progress")
+    ('b-2', None)
+    """
+    parts = key.split("/")
+    if len(parts) != 6 or "/".join(parts[:4]) != _FLEET or parts[5] != "progress" or not _NAME.fullmatch(parts[4]):
+        return None
+    return parts[4]
 
 
 def host_clock_key(name: str) -> str:

@@ -9,7 +9,9 @@ start instant, the drift's arithmetic, the plant's arguments) are tested here wi
 from __future__ import annotations
 
 import json
+import re
 import shutil
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -18,15 +20,17 @@ import numpy as np
 import pytest
 import test_multihost as multihost
 
-from hil.host import FleetError, check_tls_link, tick_drift
+from hil.host import FleetError, check_tls_link, tick_drift, write_fleet_directory, write_partial_summary
 from hil.inprocess import run_inprocess
 from hil.launcher import RigSetupError, check_rt_policy
+from hil.metrics import evaluate
+from plant.simulator import truth_columns
 from runtime.clock import monotonic_ns, monotonic_of_wall_ns, sleep_until_ns, wall_clock_ns
 from runtime.deployment import DeploymentError, HostSpec, parse_deployment
 from runtime.fleet_start import START_MARGIN_S, fleet_start
 from runtime.rigargs import RigArgs, parse_rig_args
 from runtime.scenario import load_scenario
-from runtime.truth_csv import read_truth_csv
+from runtime.truth_csv import read_truth_csv, write_truth_csv
 from runtime.zenoh_setup import TlsFiles, ZenohRouter, free_loopback_port, open_client
 from tools.netns import Namespaces
 
@@ -84,10 +88,12 @@ def test_the_drift_is_each_hosts_tick_against_the_coordinators_on_one_grid() -> 
         tick_drift({"a": a, "b": b}, "c")
 
 
-def _start(hosts: Namespaces, host: str, deployment: Path, tmp_path: Path, *extra: str) -> subprocess.Popen[bytes]:
+def _start(hosts: Namespaces, host: str, deployment: Path, tmp_path: Path, *extra: str,
+           quiet: bool = True) -> subprocess.Popen[bytes]:
     """Host ``host``'s agent in its namespace, its run directory ``tmp_path/host``, its log ``host.log``."""
     return hosts.start(hosts.name(host), ["-m", "hil.cli", "host", "--deployment", str(deployment), "--name", host,
-                                          "--out", str(tmp_path / host), "--quiet", "--no-plots", *extra],
+                                          "--out", str(tmp_path / host), *(["--quiet"] if quiet else []),
+                                          "--no-plots", *extra],
                        tmp_path / f"{host}.log", env={"FORMATION_SIL_PURE_PYTHON": "1"})
 
 
@@ -453,4 +459,77 @@ def test_a_host_whose_certificate_does_not_fit_is_refused_and_its_agent_says_why
     a.terminate()
     assert a.wait(timeout=30) == 128 + 15
     assert "linked" not in (tmp_path / "a" / "a.log").read_text(errors="replace")
+    assert not two_hosts.pids_inside()
+
+
+# --------------------------------------------------------------------------- the fleet's progress, a partial fleet
+
+def _part(truth: np.ndarray, robots: tuple[int, ...]) -> np.ndarray:
+    return truth[:, [0, *(1 + 9 * k + c for k in robots for c in range(9))]]
+
+
+def test_after_a_host_left_the_coordinator_writes_what_the_others_ran_flagged_partial(tmp_path: Path) -> None:
+    """From host directories as the coordinator collects them (here of an in-process run, split)."""
+    scenario = load_scenario().with_overrides(duration_s=0.5)
+    reference = run_inprocess(scenario, progress=False)
+    text = (TLS_GOOD[:TLS_GOOD.index("\n[tls]")] + '\n[[hosts]]\nname = "c"\naddress = "10.0.0.3"\nrobots = [4]\n'
+            ).replace("robots = [3, 4]", "robots = [3]")
+    deployment = parse_deployment(f"duration_s = 0.5\n{text}")
+    for host in ("a", "c"):  # b left: its part never came
+        robots = deployment.host(host).robots
+        (tmp_path / "hosts" / host).mkdir(parents=True)
+        write_truth_csv(tmp_path / "hosts" / host / "truth.csv", _part_columns(robots), _part(reference.truth, robots))
+    record = write_fleet_directory(deployment, scenario, tmp_path, "lockstep", hosts=["a", "c"])
+    columns, truth = read_truth_csv(tmp_path / "truth.csv", robots=(0, 1, 2, 4))
+    assert columns == _part_columns((0, 1, 2, 4))
+    assert np.array_equal(truth, _part(reference.truth, (0, 1, 2, 4)))
+    summary = write_partial_summary(record, deployment, tmp_path, ["a", "c"], "host(s) b (tcp/10.0.0.2:7447) left")
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
+    assert summary["ended"] == "failed: host(s) b (tcp/10.0.0.2:7447) left" and summary["all_pass"] is False
+    assert summary["partial"]["hosts"] == ["a", "c"] and summary["partial"]["robots"] == [0, 1, 2, 4]
+    assert summary["partial"]["missing_hosts"] == {"b": {"endpoint": "tcp/10.0.0.2:7447", "robots": [3]}}
+    conn, coll = summary["objectives"]["i_connectivity"], summary["objectives"]["ii_collision"]
+    assert conn["pass"] is True and coll["pass"] is True
+    # the same figures as the whole fleet's evaluation over the pairs of these robots
+    whole = {(e["i"], e["j"]): e for e in evaluate(scenario, reference.truth)["edges"]}
+    ours = [e for pair, e in whole.items() if 3 not in pair]
+    assert conn["pairs"] + coll["pairs"] == len(ours) == 6
+    assert coll["min_distance_m"] == pytest.approx(min(e["min_distance_m"] for e in ours if e["kind"] == "collision"))
+    assert summary["objectives"]["iii_formation"]["evaluated"] is False
+    report = (tmp_path / "report.md").read_text()
+    assert "**The run failed (host(s) b (tcp/10.0.0.2:7447) left).**" in report
+    assert "missing host b (tcp/10.0.0.2:7447, robots 3)" in report
+
+
+def _part_columns(robots: tuple[int, ...]) -> list[str]:
+    columns = truth_columns(load_scenario().robot_count)
+    return [columns[0], *(columns[1 + 9 * k + c] for k in robots for c in range(9))]
+
+
+@needs_netns
+def test_a_killed_host_leaves_a_partial_fleet_directory_and_the_coordinator_showed_the_fleets_progress(
+        two_hosts: Namespaces, tmp_path: Path) -> None:
+    deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), 2.0)
+    b = _start(two_hosts, "b", deployment, tmp_path)
+    a = _start(two_hosts, "a", deployment, tmp_path, quiet=False)
+    multihost._wait_for(lambda: multihost._plant_past(tmp_path / "b", 0.2), 120, "host b's plant past 0.2 s")
+    b.send_signal(signal.SIGKILL)
+    assert b.wait(timeout=30) == -signal.SIGKILL
+    code = a.wait(timeout=120)
+    log = (tmp_path / "a.log").read_text(errors="replace")
+    assert code == 3, log
+    assert f"partial run directory (hosts a): {tmp_path / 'a'}" in log
+    fleet = tmp_path / "a"
+    summary = json.loads((fleet / "summary.json").read_text())
+    assert summary["partial"]["hosts"] == ["a"] and list(summary["partial"]["missing_hosts"]) == ["b"]
+    assert summary["ended"].startswith("failed: host(s) b (tcp/")
+    columns, truth = read_truth_csv(fleet / "truth.csv", robots=(0, 1, 2))
+    _, own = read_truth_csv(fleet / "hosts" / "a" / "truth.csv", robots=(0, 1, 2))
+    assert np.array_equal(truth, own) and len(truth) == 1000  # a ran its robots to the end
+    assert summary["objectives"]["i_connectivity"]["pass"] and summary["objectives"]["ii_collision"]["pass"]
+    # the coordinator's progress line is the fleet's: every host's simulated time (b's, from b's agent over
+    # the link, frozen once it left), the bar at the slowest host still running
+    lines = [line for line in log.replace("\r", "\n").splitlines() if "wedge-circle [fleet]" in line]
+    assert lines, log
+    assert re.search(r"100\.0%  2\.0/2\.0 s simulated .*  a 2\.0, b 0\.[2-9] left$", lines[-1]), lines
     assert not two_hosts.pids_inside()
