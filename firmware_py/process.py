@@ -45,7 +45,7 @@ from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_
 from firmware_py.neighbour_table import NeighbourTable
 from protocols.can_codec import Sync
 from protocols.neighbour import NeighbourState
-from runtime.canbus import open_bus, quiet_socketcand_client_logs
+from runtime.canbus import Frame, FrameReader, open_bus, quiet_socketcand_client_logs, send_frames
 from runtime.clock import (
     PeriodicLoop,
     PhaseRule,
@@ -96,6 +96,8 @@ class FirmwareProcess:
         self.frames = profile.firmware_frames(self.codec)
         quiet_socketcand_client_logs()
         self.bus = open_bus(args.bus_config(self.robot)) if bus is None else bus
+        self.reader = FrameReader(self.bus)  # every frame waiting in one read (runtime.canbus)
+        self._backlog: list[Frame] = []  # read with a SYNC, after it: the next call's
         self.session = open_client(args.router_port, credential=args.zenoh_credential()) if session is None else session
         self.link = NeighbourLink(self.session, self.robot, reliable=args.mode == "lockstep",
                                   cell_size_m=self.scenario.bounds.l_max_m)
@@ -295,23 +297,30 @@ class FirmwareProcess:
 
     def _take_frames(self, timeout_s: float) -> Sync | None:
         """Lockstep: read frames until a SYNC arrives (returned) or the bus is quiet for ``timeout_s``."""
-        msg = self.bus.recv(timeout=timeout_s)
-        while msg is not None:
-            decoded = self.frames.accept(msg.arbitration_id, bytes(msg.data))
-            if isinstance(decoded, Sync):
-                self._sync_stamp_s = msg.timestamp
-                return decoded
-            self.gate.arrived(decoded)
-            if self.frames.is_feedback(decoded):
+        while True:
+            frames, self._backlog = self._backlog or self.reader.wait(timeout_s), []
+            if not frames:
+                return None
+            for index, (arb, data, stamp) in enumerate(frames):
+                decoded = self.frames.accept(arb, data)
+                if isinstance(decoded, Sync):
+                    self._sync_stamp_s = stamp
+                    self._backlog = frames[index + 1:]
+                    return decoded
+                self.gate.arrived(decoded)
+                if self.frames.is_feedback(decoded):
+                    self._feedback_rx_ns = monotonic_ns()
+
+    def _accept(self, frames: list[Frame]) -> None:
+        """Real time: take ``frames`` in order; the latest complete tick is then the newest one."""
+        for arb, data, _ in frames:
+            if self.frames.is_feedback(self.frames.accept(arb, data)):
                 self._feedback_rx_ns = monotonic_ns()
-            msg = self.bus.recv(timeout=timeout_s)
-        return None
 
     def _drain_frames(self) -> None:
-        """Real time: take every frame waiting, so the latest complete tick is the newest one."""
-        while (msg := self.bus.recv(timeout=0.0)) is not None:
-            if self.frames.is_feedback(self.frames.accept(msg.arbitration_id, bytes(msg.data))):
-                self._feedback_rx_ns = monotonic_ns()
+        """Real time: take every frame waiting."""
+        backlog, self._backlog = self._backlog, []
+        self._accept(backlog + self.reader.drain())
 
     def _await_sample(self, rule: PhaseRule, anchor_ns: int, cycle: int) -> None:
         """Real time, the phase rule: a cycle whose sample (plant tick ``cycle``) is not complete yet waits
@@ -322,11 +331,10 @@ class FirmwareProcess:
         until = rule.feedback_deadline_ns(anchor_ns, cycle)
         start = now = monotonic_ns()
         while now < until:
-            msg = self.bus.recv(timeout=(until - now) * 1e-9)
-            if msg is None:
+            frames = self.reader.wait((until - now) * 1e-9)
+            if not frames:
                 break
-            if self.frames.is_feedback(self.frames.accept(msg.arbitration_id, bytes(msg.data))):
-                self._feedback_rx_ns = monotonic_ns()
+            self._accept(frames)
             synced = self.frames.synced_sample
             if synced is not None and rule.behind(cycle, synced[0]) == 0:
                 self.feedback_wait.add(monotonic_ns() - start)
@@ -336,8 +344,9 @@ class FirmwareProcess:
             self.rig_late_feedback += 1
 
     def _send(self, right_v: float, left_v: float) -> None:
-        for arb, data in self.frames.command_frames(right_v, left_v, enable=self.core.armed):
-            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=self.codec.is_extended(arb)))
+        extended = self.codec.is_extended
+        send_frames(self.bus, [(arb, data, extended(arb))
+                               for arb, data in self.frames.command_frames(right_v, left_v, enable=self.core.armed)])
         if self._feedback_rx_ns:
             self.feedback_to_voltage.add(monotonic_ns() - self._feedback_rx_ns)
 

@@ -38,7 +38,7 @@ from firmware_py.neighbour_link import PresenceWatcher, wait_ready
 from plant.simulator import truth_columns
 from protocols.can_codec import Sync, wrap_uint32
 from protocols.neighbour import ready_key_all
-from runtime.canbus import open_bus, quiet_socketcand_client_logs, send_batch
+from runtime.canbus import FrameReader, open_bus, quiet_socketcand_client_logs, send_frames
 from runtime.clock import monotonic_ns, sleep_until_ns
 from runtime.driver_profiles import driver_profile
 from runtime.faults import CanFaults, CrashSchedule, DriverFaultSchedule
@@ -78,6 +78,7 @@ class PlantRig:
         self.buses = [open_bus(args.bus_config(k)) for k in robots] if buses is None else buses
         if len(self.buses) != n:
             raise ValueError(f"{len(self.buses)} buses for robots {robots}")
+        self.readers = [FrameReader(bus) for bus in self.buses]  # a tick's frames of a bus in one read
         self.can_faults = CanFaults.for_scenario(scenario)  # None: no CAN fault in the scenario
         self.crashes = CrashSchedule(scenario)
         self.driver_faults = DriverFaultSchedule(scenario)
@@ -113,7 +114,8 @@ class PlantRig:
         counts, currents = sample.encoder_counts.tolist(), sample.currents_a.tolist()
         speeds = sample.wheel_speeds_rad_s.tolist()
         extended = self.codec.is_extended
-        sync = _msg(*self.codec.encode(Sync(wrap_uint32(tick), wrap_uint32(now_ns // 1000))))
+        sync_id, sync_data = self.codec.encode(Sync(wrap_uint32(tick), wrap_uint32(now_ns // 1000)))
+        sync = (sync_id, sync_data, extended(sync_id))
         faults = self.can_faults
         for i, (k, bus) in enumerate(zip(self.robots, self.buses, strict=True)):
             driver = self.drivers[i]
@@ -122,9 +124,9 @@ class PlantRig:
             frames = driver.tick_frames(tick, now_ns, counts[k], currents[k], speeds[k])
             if faults is not None:
                 frames = faults[k].to_firmware(tick, frames)  # SYNC is exempt (runtime.faults)
-            batch = [_msg(arb, data, extended(arb)) for arb, data in frames]
+            batch = [(arb, data, extended(arb)) for arb, data in frames]
             batch.append(sync)
-            send_batch(bus, batch)
+            send_frames(bus, batch)
             self.sent_ns[i] = monotonic_ns()
         self.can_send.add(monotonic_ns() - t1)
 
@@ -132,9 +134,9 @@ class PlantRig:
         """Lockstep: every live robot's command of this tick; a silent one is marked dead."""
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
-        for i, (k, bus) in enumerate(zip(self.robots, self.buses, strict=True)):
+        for i, (k, reader) in enumerate(zip(self.robots, self.readers, strict=True)):
             down = self.crashes.down(k, tick)  # an injected crash: no command is coming, nothing to wait for
-            received = _await_command(bus, self.cmd_ids, timeout_s if self.alive[i] and not down else 0.0)
+            received = _await_command(reader, self.cmd_ids, timeout_s if self.alive[i] and not down else 0.0)
             commands = received if self.can_faults is None else self.can_faults[k].to_driver(tick, received)
             for frame in commands:
                 self.drivers[i].receive(*frame, now_ns)  # a refused one is counted there
@@ -175,8 +177,8 @@ class PlantRig:
     def drain_commands(self, tick: int) -> None:
         """Real time: take whatever commands arrived since the last tick."""
         now_ns = tick * self.period_ns
-        for i, (k, bus) in enumerate(zip(self.robots, self.buses, strict=True)):
-            commands = _drain_commands(bus, self.cmd_ids)
+        for i, (k, reader) in enumerate(zip(self.robots, self.readers, strict=True)):
+            commands = [(arb, data) for arb, data, _ in reader.drain() if arb in self.cmd_ids]
             if self.can_faults is not None:
                 commands = self.can_faults[k].to_driver(tick, commands)
             valid = [self.drivers[i].receive(*frame, now_ns) for frame in commands]
@@ -291,34 +293,23 @@ def _realtime_ticks(rig: PlantRig, ticks: int, epoch_ns: int):  # noqa: ANN202
         yield tick
 
 
-def _msg(arbitration_id: int, data: bytes, extended: bool = False) -> can.Message:
-    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended)
-
-
-def _await_command(bus: can.BusABC, cmd_ids: frozenset[int], timeout_s: float) -> list[tuple[int, bytes]]:
+def _await_command(reader: FrameReader, cmd_ids: frozenset[int], timeout_s: float) -> list[tuple[int, bytes]]:
     """Lockstep: read until each of this robot's command frames of the tick has arrived (returned, in order),
-    or time out (what arrived so far; empty: none)."""
+    or time out (what arrived so far; empty: none). Frames after the last command stay unread: they are
+    the next tick's (a firmware sends nothing before the next SYNC, so there are none)."""
     deadline = time.monotonic() + timeout_s
     waiting = set(cmd_ids)
     commands: list[tuple[int, bytes]] = []
     while True:
-        msg = bus.recv(timeout=max(deadline - time.monotonic(), 0.0))
-        if msg is None:
+        frames = reader.wait(max(deadline - time.monotonic(), 0.0))
+        if not frames:
             return commands
-        if msg.arbitration_id in waiting:
-            commands.append((msg.arbitration_id, bytes(msg.data)))
-            waiting.discard(msg.arbitration_id)
-            if not waiting:
-                return commands
-
-
-def _drain_commands(bus: can.BusABC, cmd_ids: frozenset[int]) -> list[tuple[int, bytes]]:
-    """Real time: every command that arrived since the last tick, in order (the drivers take the last valid one)."""
-    commands = []
-    while (msg := bus.recv(timeout=0.0)) is not None:
-        if msg.arbitration_id in cmd_ids:
-            commands.append((msg.arbitration_id, bytes(msg.data)))
-    return commands
+        for arb, data, _ in frames:
+            if arb in waiting:
+                commands.append((arb, data))
+                waiting.discard(arb)
+        if not waiting:
+            return commands
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,8 +22,9 @@ from __future__ import annotations
 import logging
 import os
 import re
+import select
 import socket
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -33,9 +34,12 @@ __all__ = [
     "INTERFACES",
     "BusConfig",
     "BusConfigError",
+    "Frame",
+    "FrameReader",
     "open_bus",
     "quiet_socketcand_client_logs",
-    "send_batch",
+    "send_frames",
+    "socketcand_send_text",
     "vcan_available",
 ]
 
@@ -206,41 +210,145 @@ def vcan_available(channel: str = "vcan0") -> bool:
     return True
 
 
-def send_batch(bus: can.BusABC, messages: list[can.Message]) -> None:
-    """Send ``messages`` in order, as one write on a socketcand bus.
+Frame = tuple[int, bytes, float]
+"""A received frame as the rig's hot paths take it: arbitration ID, data, receive time [s]."""
+
+
+def send_frames(bus: can.BusABC, frames: Sequence[tuple[int, bytes, bool]]) -> None:
+    """Send ``(arbitration_id, data, is_extended)`` frames in order, as one write on a socketcand bus.
 
     python-can's socketcand client writes every frame with its own
     ``sendall`` and, with ``tcp_tune``, a ``setsockopt(TCP_QUICKACK)`` after
     it: two system calls per frame, and with TCP_NODELAY one segment per
     frame (one wake-up of the medium and of every receiver per frame). Here
-    each frame is formatted by python-can's own
-    ``convert_can_message_to_ascii_message`` (the same text its ``send``
-    writes) and the batch goes out with one ``sendall``, then one
-    ``TCP_QUICKACK`` as its ``tcp_tune`` does: one segment and two system
-    calls per batch. (Before, the batch was corked around python-can's
-    ``send`` of each frame: one segment too, but ``2 + 2 n`` system calls.)
-    The frames and their order are unchanged. Other interfaces (and a
-    client without those attributes, should python-can rename them) send
-    frame by frame.
+    the batch goes out with one ``sendall``, then one ``TCP_QUICKACK`` as
+    its ``tcp_tune`` does: one segment and two system calls per batch. Each
+    frame is written as :func:`socketcand_send_text`, the text python-can's
+    own ``send`` writes, character for character (tested against it), made
+    without a ``can.Message`` per frame. Other interfaces (and a client
+    without those attributes, should python-can rename them) send frame by
+    frame through ``bus.send``.
     """
-    sock = getattr(bus, "_SocketCanDaemonBus__socket", None) if _TO_ASCII is not None else None
-    if sock is None or len(messages) < 2:
-        for message in messages:
-            bus.send(message)
+    sock = _socketcand_socket(bus)
+    if sock is None:
+        for arbitration_id, data, extended in frames:
+            bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended))
         return
-    assert _TO_ASCII is not None
-    sock.sendall("".join(map(_TO_ASCII, messages)).encode("ascii"))
+    sock.sendall("".join([socketcand_send_text(*frame) for frame in frames]).encode("ascii"))
     if _QUICKACK is not None and getattr(bus, "_SocketCanDaemonBus__tcp_tune", False):
         sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
 
 
-def _socketcand_formatter() -> Callable[[can.Message], str] | None:
-    try:
-        from can.interfaces.socketcand.socketcand import convert_can_message_to_ascii_message
-    except ImportError:  # pragma: no cover - python-can moved it: frame by frame
+def socketcand_send_text(arbitration_id: int, data: bytes, extended: bool) -> str:
+    """``< send ID DLC B0 ... >`` as python-can 4's socketcand client writes it (bytes in ``%x``)."""
+    ident = f"{arbitration_id & 0x1FFFFFFF:08X}" if extended else f"{arbitration_id & 0x7FF:03X}"
+    return f"< send {ident} {len(data):X} {' '.join([_HEX[b] for b in data])} >"
+
+
+_HEX = tuple(f"{value:x}" for value in range(256))
+
+# "< frame ID SECONDS.MICROS DATA " (the ">" split off), as socketcand and the medium write it.
+_FRAME_TEXT = re.compile(r"\s*< frame ([0-9A-Fa-f]{1,8}) ([0-9.]+) ([0-9A-Fa-f]*) ")
+_INCOMPLETE_MAX = 200  # python-can's client drops an unfinished message longer than this
+
+
+class FrameReader:
+    """Every frame waiting on a bus, taken in one go.
+
+    python-can's socketcand client returns one frame per ``recv`` and, when
+    its buffer is empty, calls ``select`` first and ``setsockopt`` after the
+    read: with a tick's four or five frames and the final empty check, about
+    a dozen system calls and five ``can.Message`` objects per tick. Here one
+    non-blocking ``recv`` takes whatever has arrived and one regular
+    expression parses every frame of it; what python-can's client had
+    already buffered comes first, and an unfinished message goes back into
+    its buffer, so ``bus.recv`` and a reader can take turns on one bus.
+    Anything that is not a data frame (an ``< error >`` message) goes
+    through python-can's own parser, as ``bus.recv`` would have it. Other
+    interfaces are read with ``bus.recv``, frame by frame.
+    """
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self._sock = _socketcand_socket(bus)
+        self._tune = bool(getattr(bus, "_SocketCanDaemonBus__tcp_tune", False))
+
+    def drain(self) -> list[Frame]:
+        """Every frame that has arrived, in order; empty if none (never blocks)."""
+        if self._sock is None:
+            frames = []
+            while (msg := self.bus.recv(timeout=0.0)) is not None:
+                frames.append((msg.arbitration_id, bytes(msg.data), msg.timestamp))
+            return frames
+        return self._take(self._read())
+
+    def wait(self, timeout_s: float) -> list[Frame]:
+        """The frames that have arrived, waiting up to ``timeout_s`` for the first if there are none."""
+        frames = self.drain()
+        if frames or timeout_s <= 0:
+            return frames
+        if self._sock is None:
+            msg = self.bus.recv(timeout=timeout_s)
+            return [] if msg is None else [(msg.arbitration_id, bytes(msg.data), msg.timestamp), *self.drain()]
+        ready, _, _ = select.select([self._sock], [], [], timeout_s)
+        return self.drain() if ready else []
+
+    def _read(self) -> str:
+        assert self._sock is not None
+        try:
+            data = self._sock.recv(65536, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return ""
+        except OSError as exc:
+            raise can.CanOperationError(f"Failed to receive: {exc}") from exc
+        if not data:
+            raise can.CanOperationError("Failed to receive: the socketcand server closed the connection")
+        if self._tune and _QUICKACK is not None:
+            self._sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
+        return data.decode("ascii")
+
+    def _take(self, text: str) -> list[Frame]:
+        bus = self.bus
+        frames: list[Frame] = []
+        queued = bus._SocketCanDaemonBus__message_buffer  # type: ignore[attr-defined]
+        while queued:  # parsed by an earlier bus.recv and not taken yet
+            msg = queued.popleft()
+            frames.append((msg.arbitration_id, bytes(msg.data), msg.timestamp))
+        text = bus._SocketCanDaemonBus__receive_buffer + text  # type: ignore[attr-defined]
+        if not text:
+            return frames
+        pieces = text.split(">")
+        rest = pieces.pop()
+        bus._SocketCanDaemonBus__receive_buffer = rest if len(rest) <= _INCOMPLETE_MAX else ""  # type: ignore[attr-defined]
+        match = _FRAME_TEXT.fullmatch
+        for piece in pieces:
+            found = match(piece)
+            if found is not None:
+                frames.append((int(found[1], 16), bytes.fromhex(found[3]), float(found[2])))
+                continue
+            start = piece.find("<")
+            msg = None if start < 0 or _FROM_ASCII is None else _FROM_ASCII(piece[start:] + ">")
+            if msg is not None:
+                frames.append((msg.arbitration_id, bytes(msg.data), msg.timestamp))
+        return frames
+
+
+def _socketcand_socket(bus: can.BusABC) -> socket.socket | None:
+    """The TCP socket of python-can's socketcand client, where the attributes relied on are there."""
+    sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
+    if sock is None or _FROM_ASCII is None:
         return None
-    return convert_can_message_to_ascii_message  # type: ignore[no-any-return]
+    buffers = ("_SocketCanDaemonBus__message_buffer", "_SocketCanDaemonBus__receive_buffer")
+    return sock if all(hasattr(bus, name) for name in buffers) else None
 
 
-_TO_ASCII = _socketcand_formatter()
+def _socketcand_parser() -> Callable[[str], can.Message | None] | None:
+    try:
+        from can.interfaces.socketcand.socketcand import convert_ascii_message_to_can_message
+    except ImportError:  # pragma: no cover - python-can moved it: frame by frame through bus.recv
+        return None
+    return convert_ascii_message_to_can_message  # type: ignore[no-any-return]
+
+
+_FROM_ASCII = _socketcand_parser()
 _QUICKACK: int | None = getattr(socket, "TCP_QUICKACK", None)

@@ -227,10 +227,10 @@ def test_the_mediums_log_lines_are_python_cans_writers_byte_for_byte(tmp_path: P
                   "tcp_tune": True}
         a, b = can.Bus(**kwargs), can.Bus(**kwargs)
         try:
-            from runtime.canbus import send_batch
+            from runtime.canbus import send_frames
 
-            for _ in range(3):
-                send_batch(a, frames)  # one segment: one batch of the hot path
+            for _ in range(3):  # one segment: one batch of the hot path
+                send_frames(a, [(f.arbitration_id, bytes(f.data), f.is_extended_id) for f in frames])
                 recv_n(b, len(frames))
             a.send(frames[0])  # and a single frame
             recv_n(b, 1)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import types
 
-import can
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -96,19 +95,22 @@ def test_rule_refuses_a_budget_beyond_the_period() -> None:
 # -- the firmware's wait, on a scripted bus ------------------------------------
 
 
-class ScriptedBus:
-    """Hands out the frames given, then times out (returns None) after sleeping nothing."""
+class ScriptedReader:
+    """A FrameReader whose frames arrive one per wait, then times out (returns none) after sleeping nothing."""
 
     def __init__(self, frames: list[tuple[int, bytes]]) -> None:
         self.frames = list(frames)
         self.timeouts: list[float] = []
 
-    def recv(self, timeout: float) -> can.Message | None:
-        self.timeouts.append(timeout)
+    def drain(self) -> list[tuple[int, bytes, float]]:
+        return []
+
+    def wait(self, timeout_s: float) -> list[tuple[int, bytes, float]]:
+        self.timeouts.append(timeout_s)
         if not self.frames:
-            return None
+            return []
         arb, data = self.frames.pop(0)
-        return can.Message(arbitration_id=arb, data=data, is_extended_id=False)
+        return [(arb, data, 0.0)]
 
 
 def _sample(tick: int) -> list[tuple[int, bytes]]:
@@ -117,8 +119,9 @@ def _sample(tick: int) -> list[tuple[int, bytes]]:
 
 
 def _firmware(frames: list[tuple[int, bytes]], have: int | None) -> types.SimpleNamespace:
-    fw = types.SimpleNamespace(frames=FirmwareFrames(CODEC), bus=ScriptedBus(frames), feedback_wait=LatencyStats(),
-                               rig_late_feedback=0, _feedback_rx_ns=0)
+    fw = types.SimpleNamespace(frames=FirmwareFrames(CODEC), reader=ScriptedReader(frames),
+                               feedback_wait=LatencyStats(), rig_late_feedback=0, _feedback_rx_ns=0)
+    fw._accept = lambda frames: FirmwareProcess._accept(fw, frames)  # type: ignore[arg-type]
     if have is not None:
         for arb, data in _sample(have):
             fw.frames.accept(arb, data)
@@ -132,7 +135,7 @@ def _await(fw: types.SimpleNamespace, anchor_ns: int, cycle: int) -> None:  # ro
 def test_firmware_runs_at_once_on_the_sample_it_needs() -> None:
     fw = _firmware([], have=7)
     _await(fw, anchor_ns=monotonic_ns(), cycle=7)
-    assert fw.bus.timeouts == [] and fw.rig_late_feedback == 0 and fw.feedback_wait.count == 0
+    assert fw.reader.timeouts == [] and fw.rig_late_feedback == 0 and fw.feedback_wait.count == 0
 
 
 def test_firmware_waits_for_a_late_sample_and_uses_it() -> None:
@@ -140,7 +143,7 @@ def test_firmware_waits_for_a_late_sample_and_uses_it() -> None:
     now = monotonic_ns()
     _await(fw, anchor_ns=now - 7 * T - T // 4, cycle=7)  # at its deadline: T/4 left to wait
     assert fw.frames.synced_sample is not None and fw.frames.synced_sample[0] == 7
-    assert len(fw.bus.timeouts) == 3 and 0 < fw.bus.timeouts[0] <= T / 4 * 1e-9 + 1e-6
+    assert len(fw.reader.timeouts) == 3 and 0 < fw.reader.timeouts[0] <= T / 4 * 1e-9 + 1e-6
     assert fw.feedback_wait.count == 1 and fw.rig_late_feedback == 0
 
 
@@ -151,7 +154,7 @@ def test_a_sample_the_rig_did_not_deliver_by_the_feedback_deadline_is_the_rigs_m
     # a cycle that itself woke after its feedback deadline: the firmware was late, not the rig
     late = _firmware([], have=6)
     _await(late, anchor_ns=monotonic_ns() - 8 * T, cycle=7)
-    assert late.bus.timeouts == [] and late.rig_late_feedback == 0
+    assert late.reader.timeouts == [] and late.rig_late_feedback == 0
 
 
 def test_the_anchor_is_when_sample_0_reached_the_bus_not_when_it_was_read() -> None:

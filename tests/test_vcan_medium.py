@@ -339,12 +339,15 @@ def test_a_client_can_join_a_busy_channel(open_client) -> None:
         thread.join(5)
 
 
-def test_send_batch_delivers_whole_and_in_order_in_one_write_on_the_socketcand_socket(open_client,  # noqa: ANN001
-                                                                                        monkeypatch) -> None:
-    from runtime.canbus import send_batch
+def test_send_frames_delivers_whole_and_in_order_in_one_write_on_the_socketcand_socket(open_client,  # noqa: ANN001
+                                                                                         monkeypatch) -> None:
+    from runtime.canbus import send_frames
+
+    def send_batch(bus: can.BusABC, batch: list[can.Message]) -> None:
+        send_frames(bus, [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in batch])
 
     a, b = open_client(), open_client()
-    # send_batch writes python-can's own socket: it must still be where send_batch looks for it.
+    # send_frames writes python-can's own socket: it must still be where send_frames looks for it.
     sock = getattr(a, "_SocketCanDaemonBus__socket", None)
     assert isinstance(sock, socket.socket) and getattr(a, "_SocketCanDaemonBus__tcp_tune", None) is True
     writes: list[bytes] = []
