@@ -61,13 +61,18 @@ from runtime.fleet import firmware_config
 from runtime.realtime import apply_or_exit
 from runtime.rigargs import RigArgs, StopRequest, parse_rig_args
 from runtime.scenario import GAIN_KEYS, load_scenario
-from runtime.timing import LatencyStats
+from runtime.timing import CpuSections, LatencyStats
 from runtime.tracelog import TraceWriter, trace_path
 from runtime.zenoh_setup import open_client
 
 NEIGHBOUR_WAIT_S = 5.0  # lockstep: a neighbour silent this long (wall) is given up as dead
 IDLE_EXIT_S = 10.0  # no SYNC this long beyond what the plant itself may wait: the plant is gone, stop
 MAVLINK_SERVICE_HZ = 100.0  # how often the ground link is serviced (simulated time)
+# A real-time cycle's CPU, by section (timing/robotK.json "cpu_per_cycle_us"): sleeping and waking;
+# reading the bus (frames decoded, the wait for a late sample); watching the drivers and taking the
+# neighbours' states; the control law; the command frames out; the trace; publishing this robot's
+# state (every exchange tick); the MAVLink ground link (at MAVLINK_SERVICE_HZ).
+CYCLE_SECTIONS = ("wake", "can_in", "neighbours_in", "law", "can_out", "trace", "neighbours_out", "mavlink")
 
 
 class FirmwareProcess:
@@ -130,6 +135,8 @@ class FirmwareProcess:
         self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
         self.trace = TraceWriter(trace_path(args.run_dir, self.robot), self.robot, self.config.period_ns)
         self.trace_cpu = LatencyStats()  # CPU time of recording each tick in the trace
+        self.cycle_cpu = CpuSections(CYCLE_SECTIONS, thread_cpu_ns)  # real time: where a cycle's CPU goes
+        self.cycles = 0  # real time: cycles the loop went through (computed or not)
 
     def _watch_drivers(self) -> None:
         """Hold while the drivers report an over-current, and tell the ground station."""
@@ -418,12 +425,17 @@ class FirmwareProcess:
         loop = PeriodicLoop(period, start_ns=rule.deadline_ns(anchor_ns, 0))
         last_tick = -1
         last_sample = None  # plant tick of the feedback used last (its SYNC follows it)
+        cpu = self.cycle_cpu
+        cpu.restart()
         for tick, deadline_ns, wake_ns in loop:
             if tick >= ticks or StopRequest.requested:
                 break
+            cpu.mark("wake")  # since the last cycle's end: the sleep's system calls and the wake-up
+            self.cycles += 1
             self.wake_lateness.add(wake_ns - deadline_ns)
             self._drain_frames()
             self._await_sample(rule, anchor_ns, tick)
+            cpu.mark("can_in")
             synced = self.frames.synced_sample  # the latest complete tick: both wheels, then its SYNC
             if synced is None:
                 continue
@@ -440,17 +452,23 @@ class FirmwareProcess:
             last_sample = sample_tick
             self._watch_drivers()
             neighbours = self._latest_states(tick)
+            cpu.mark("neighbours_in")
             start = monotonic_ns()
             out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours,
                                  dt_s=(tick - last_tick) * period * 1e-9 if last_tick >= 0 else None,
                                  feedback_dt_s=sample_dt)
             self.compute.add(monotonic_ns() - start)
             self.stale_neighbour_ticks += bool(self.core.lost_neighbours)
+            cpu.mark("law")
             self._send(out.right_v, out.left_v)
+            cpu.mark("can_out")
             self._record(tick, out, neighbours)
+            cpu.mark("trace")
             if tick // every != last_tick // every or last_tick < 0:
                 self._publish_state(tick, self.core.published_state())
+            cpu.mark("neighbours_out")
             self._service_ground(self.config.tick_time_s(tick))
+            cpu.mark("mavlink")
             last_tick = tick
             self.ticks_done = tick + 1
         self.overruns, self.skipped = loop.overruns, loop.skipped
@@ -484,6 +502,8 @@ class FirmwareProcess:
                                  else dataclasses.asdict(self.neighbour_faults.stats)),
             "mavlink_us": self.mavlink_time.summary(),
             "trace_cpu_us": self.trace_cpu.summary(),
+            "cycles": self.cycles if self.args.mode == "realtime" else None,
+            "cpu_per_cycle_us": self.cycle_cpu.summary(self.cycles) if self.args.mode == "realtime" else None,
             "mavlink": None if self.ground is None else {
                 "system_id": self.robot + 1, "stats": dataclasses.asdict(self.ground.vehicle.stats),
                 "actions": self.ground.applied, "armed": self.core.armed, "hold": self.core.hold,

@@ -23,12 +23,13 @@ microseconds, ready for ``summary.json``.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import numpy as np
 
-__all__ = ["DEFAULT_CAPACITY", "JitterRecorder", "LatencyStats", "TimingError", "cpu_per_tick_us", "period_jitter"]
+__all__ = ["DEFAULT_CAPACITY", "CpuSections", "JitterRecorder", "LatencyStats", "TimingError", "cpu_per_tick_us",
+           "period_jitter"]
 
 DEFAULT_CAPACITY = 1_000_000
 """Samples retained per recorder by default (8 MB of int64 when full)."""
@@ -226,6 +227,39 @@ class JitterRecorder:
     def summary(self) -> dict[str, Any]:
         """``{"lateness": {...}, "period_jitter": {...}}``, each as :meth:`LatencyStats.summary`."""
         return {"lateness": self.lateness.summary(), "period_jitter": self.period_jitter.summary()}
+
+
+class CpuSections:
+    """Where a loop's CPU time goes: ``clock`` (the thread's CPU time [ns], ``runtime.clock.thread_cpu_ns``)
+    summed per named section.
+
+    ``mark(name)`` charges the CPU time since the previous mark (or since
+    construction, or :meth:`restart`) to ``name``; ``summary(cycles)`` gives
+    each section's mean per cycle [us]. CPU time, not wall time: a section
+    that waits for a core or sleeps is not charged for it. Each mark reads
+    the clock once (the thread's CPU clock: a system call of about a
+    microsecond).
+    """
+
+    __slots__ = ("totals_ns", "_clock", "_last")
+
+    def __init__(self, names: Sequence[str], clock: Callable[[], int]) -> None:
+        self.totals_ns = dict.fromkeys(names, 0)
+        self._clock = clock
+        self._last = clock()
+
+    def restart(self) -> None:
+        """Charge nothing for the time since the last mark (a wait that is not a section's)."""
+        self._last = self._clock()
+
+    def mark(self, name: str) -> None:
+        now = self._clock()
+        self.totals_ns[name] += now - self._last
+        self._last = now
+
+    def summary(self, cycles: int) -> dict[str, float]:
+        """``{section: mean CPU per cycle [us]}`` over ``cycles`` (none: zeros)."""
+        return {name: round(total / cycles / 1000, 2) if cycles else 0.0 for name, total in self.totals_ns.items()}
 
 
 def cpu_per_tick_us(timing: dict[str, Any]) -> list[tuple[str, float]]:

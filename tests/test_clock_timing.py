@@ -241,3 +241,21 @@ def test_cpu_per_tick_lists_the_processes_that_reported_a_figure() -> None:
     assert cpu_per_tick_us(timing) == [("CAN medium", 500.0), ("plant", 800.0), ("firmware robot 0", 400.0),
                                        ("launcher (Zenoh + MAVLink routers)", 100.0)]
     assert cpu_per_tick_us({}) == [] and cpu_per_tick_us({"plant": {"ticks": 0}}) == []
+
+
+def test_cpu_sections_charge_each_mark_the_time_since_the_one_before() -> None:
+    from runtime.timing import CpuSections
+
+    now = [1_000]
+    sections = CpuSections(("a", "b"), clock=lambda: now[0])
+    for step_a, step_b in ((5_000, 2_000), (7_000, 0), (3_000, 4_000)):
+        now[0] += step_a
+        sections.mark("a")
+        now[0] += step_b
+        sections.mark("b")
+    now[0] += 50_000
+    sections.restart()  # a wait that is nobody's
+    now[0] += 1_000
+    sections.mark("b")
+    assert sections.totals_ns == {"a": 15_000, "b": 7_000}
+    assert sections.summary(3) == {"a": 5.0, "b": 2.33} and sections.summary(0) == {"a": 0.0, "b": 0.0}

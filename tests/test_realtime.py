@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 from proc_helpers import assert_all_gone, processes_naming
 
+from firmware_py.process import CYCLE_SECTIONS
 from hil.launcher import RigSetupError, check_rt_policy, run_rig
 from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, probe, rt_plan
 from runtime.rigargs import RigArgs, parse_rig_args
@@ -138,6 +139,12 @@ def test_fifo_policy_runs_every_rig_process_as_planned(policy: str, tmp_path) ->
         assert seen[name]["locked_kb"] > 50_000  # mlockall took: every mapping (a Python process maps 100s of MB)
     assert outcome.record is not None
     assert outcome.record.timing["scheduling"]["observed"] == seen  # into summary.json's timing
+    for robot in outcome.record.timing["robots"]:  # where a cycle's CPU went, section by section
+        sections = robot["cpu_per_cycle_us"]
+        assert set(sections) == set(CYCLE_SECTIONS) and sections["law"] > 0 and sections["can_in"] > 0
+        # the main thread's sections fit in the whole process's CPU over the loop (its other threads too)
+        assert 0 < robot["cycles"] <= outcome.record.timing["plant"]["ticks"]
+        assert 0 < sum(sections.values()) * robot["cycles"] * 1e-6 <= robot["cpu_s"] * 1.01
     # the launcher itself (its routers) kept the default scheduling
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
 
