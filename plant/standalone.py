@@ -21,7 +21,9 @@ runs on its own clock, as it must on a bus of real drivers.
   ``zenohd`` (README, "Zenoh security").
 - Writes ``truth.csv``, ``timing/plant.json`` and the resolved ``scenario.toml`` into ``--out``
   after ``--duration`` (the scenario's ``duration_s`` by default, exit 0) or on SIGINT, SIGTERM,
-  SIGHUP (exit ``128 + signal``).
+  SIGHUP (exit ``128 + signal``), and records each of its buses, every frame it sends and
+  receives, in ``--out``/``can/<channel>.log`` (candump ``-L``, ``runtime.standalone.RecordedBus``,
+  as the firmware command does).
 
 Bad input (an option, the scenario, an unknown driver profile, a robot not in the scenario, a bus
 that does not exist, a router that cannot listen): one line, exit status 2.
@@ -42,6 +44,7 @@ from runtime.rigargs import RigArgs, StopRequest
 from runtime.scenario import DRIVER_PROFILES, Scenario, ScenarioError, load_scenario
 from runtime.standalone import (
     OneLineParser,
+    RecordedBus,
     StandaloneError,
     StopSignals,
     fail,
@@ -146,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     out = a.out or Path("runs") / f"plant-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(scenario.to_toml())
+    # every frame of each bus, both directions, as the firmware command records its own
+    buses = [RecordedBus(bus, out / "can" / f"{configs[k].channel}.log", configs[k].channel)
+             for k, bus in zip(robots, buses, strict=True)]
     args = RigArgs(scenario=out / "scenario.toml", run_dir=out, mode="realtime", router_port=router_port or 0,
                    can_interface=spec.interface, can_port=spec.port, channel_prefix=spec.channel,
                    robots=tuple(robots))

@@ -27,7 +27,7 @@ from hil.canlog import read_candump
 from hil.metrics import evaluate
 from hil.rundir import read_truth_csv
 from hil.vcan_medium import VcanMedium
-from protocols.can_codec import Wheel
+from protocols.can_codec import Sync, VoltageCommand, Wheel, WheelFeedback
 from protocols.neighbour import ready_key
 from runtime.canbus import BusConfig, open_bus
 from runtime.clock import PeriodicLoop
@@ -347,6 +347,14 @@ def test_standalone_plant_and_firmware_against_each_other_meet_i_and_ii(
         text = (tmp_path / f"fw{k}.log").read_text()
         assert "running at 500 Hz" in text
         assert read_candump(tmp_path / f"fw{k}" / "can" / f"vcan{k}.log")
+        # the plant records its side of each bus: the drivers' frames out, the firmware's commands in
+        recorded = read_candump(tmp_path / "plant" / "can" / f"vcan{k}.log")
+        codec = driver_profile(load_scenario(SWAP)).codec()
+        sent = [codec.decode(m.arbitration_id, bytes(m.data)) for m in recorded if not m.is_rx]
+        received = [codec.decode(m.arbitration_id, bytes(m.data)) for m in recorded if m.is_rx]
+        assert any(isinstance(f, WheelFeedback) for f in sent) and any(isinstance(f, Sync) for f in sent)
+        commands = [f for f in received if isinstance(f, VoltageCommand)]
+        assert commands and max(max(abs(c.right_v), abs(c.left_v)) for c in commands) > 1.0
 
 
 def _popen(started: list, log_path: Path, *argv: str | Path) -> subprocess.Popen:
