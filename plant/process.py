@@ -39,18 +39,22 @@ from plant.simulator import truth_columns
 from protocols.can_codec import Sync, wrap_uint32
 from protocols.neighbour import ready_key_all
 from runtime.canbus import FrameReader, open_bus, quiet_socketcand_client_logs, send_frames
-from runtime.clock import monotonic_ns, sleep_until_ns
+from runtime.clock import monotonic_ns, sleep_until_ns, thread_cpu_ns
 from runtime.driver_profiles import driver_profile
 from runtime.faults import CanFaults, CrashSchedule, DriverFaultSchedule
 from runtime.fleet import build_plant
 from runtime.realtime import apply_or_exit
 from runtime.rigargs import RigArgs, StopRequest, parse_rig_args
 from runtime.scenario import load_scenario
-from runtime.timing import LatencyStats
+from runtime.timing import CpuSections, LatencyStats
 from runtime.truth_csv import write_truth_csv
 from runtime.zenoh_setup import open_client
 
 PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
+# A real-time tick's CPU, by section (timing/plant.json "cpu_per_tick_us"): sleeping, waking and the
+# progress line; the commands read off every bus; sensing and every bus's feedback frames and SYNC
+# out; the drivers' outputs applied, the truth row and the integration step.
+TICK_SECTIONS = ("wake", "commands_in", "feedback_out", "physics")
 
 
 class PlantRig:
@@ -101,6 +105,7 @@ class PlantRig:
         self.late_ticks = 0
         self.tick_lateness = LatencyStats()  # real time: a tick's start after its deadline
         self.physics = LatencyStats()  # sensing and integration, per tick
+        self.tick_cpu = CpuSections(TICK_SECTIONS, thread_cpu_ns)  # real time: where a tick's CPU goes
         self.can_send = LatencyStats()  # sending a tick's frames on every bus
         self.command_wait = LatencyStats()  # lockstep: waiting for every robot's command
 
@@ -217,6 +222,7 @@ class PlantRig:
             "command_wait_us": self.command_wait.summary(),
             "can_faults": None if self.can_faults is None else [f.stats.as_dict() for f in self.can_faults],
             "rejoined_at_ticks": self.rejoined,
+            "cpu_per_tick_us": self.tick_cpu.summary(self.done) if self.args.mode == "realtime" else None,
         }, indent=2) + "\n")
 
     def close(self) -> None:
@@ -242,6 +248,8 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
         start_wall, start_cpu = time.monotonic(), time.process_time()
         epoch_ns = monotonic_ns()  # real time: t = 0 is now, once every firmware is ready
         last_progress = 0.0
+        cpu = rig.tick_cpu
+        cpu.restart()
         for tick in (range(ticks) if args.mode == "lockstep" else _realtime_ticks(rig, ticks, epoch_ns)):
             if StopRequest.requested:
                 break
@@ -253,9 +261,13 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
             else:
                 # At this tick's deadline: the commands that arrived during the last
                 # period act from now on; then this tick's feedback goes out.
+                cpu.mark("wake")
                 rig.drain_commands(tick)
+                cpu.mark("commands_in")
                 rig.send_feedback(tick)
+                cpu.mark("feedback_out")
                 rig.integrate(tick)
+                cpu.mark("physics")
             wall = time.monotonic()
             if wall - last_progress >= PROGRESS_PERIOD_S:
                 last_progress = wall

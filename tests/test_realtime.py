@@ -20,6 +20,7 @@ from proc_helpers import assert_all_gone, processes_naming
 
 from firmware_py.process import CYCLE_SECTIONS
 from hil.launcher import RigSetupError, check_rt_policy, run_rig
+from plant.process import TICK_SECTIONS
 from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, probe, rt_plan
 from runtime.rigargs import RigArgs, parse_rig_args
 from runtime.scenario import load_scenario
@@ -145,6 +146,9 @@ def test_fifo_policy_runs_every_rig_process_as_planned(policy: str, tmp_path) ->
         # the main thread's sections fit in the whole process's CPU over the loop (its other threads too)
         assert 0 < robot["cycles"] <= outcome.record.timing["plant"]["ticks"]
         assert 0 < sum(sections.values()) * robot["cycles"] * 1e-6 <= robot["cpu_s"] * 1.01
+    plant = outcome.record.timing["plant"]
+    assert set(plant["cpu_per_tick_us"]) == set(TICK_SECTIONS) and min(plant["cpu_per_tick_us"].values()) > 0
+    assert sum(plant["cpu_per_tick_us"].values()) * plant["ticks"] * 1e-6 <= plant["cpu_s"] * 1.01
     # the launcher itself (its routers) kept the default scheduling
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
 
