@@ -48,10 +48,11 @@ def test_every_plant_gets_the_coordinators_start_instant_whenever_it_asks() -> N
         assert before + START_MARGIN_S * 1e9 <= instant <= wall_clock_ns() + START_MARGIN_S * 1e9
         assert fleet_start(other, "follow", 5.0) == (instant, None)  # declared before it asked: history
         token.undeclare()
-        with pytest.raises(TimeoutError, match="no start instant"):
-            fleet_start(other, "follow", 0.3)
-    with pytest.raises(ValueError, match="announce or follow"):
-        fleet_start(coordinator, "lead", 1.0)
+    with ZenohRouter() as router, open_client(router.port) as alone:  # no coordinator
+        with pytest.raises(TimeoutError, match="no start instant from the coordinator's plant within 0.3 s"):
+            fleet_start(alone, "follow", 0.3)
+        with pytest.raises(ValueError, match="announce or follow"):
+            fleet_start(alone, "lead", 1.0)
 
 
 def test_an_instant_on_the_wall_clock_moves_onto_the_monotonic_clock() -> None:
