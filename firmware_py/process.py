@@ -45,7 +45,7 @@ from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_
 from firmware_py.neighbour_table import NeighbourTable
 from protocols.can_codec import Sync
 from protocols.neighbour import NeighbourState
-from runtime.canbus import open_bus, quiet_socketcand_client_logs
+from runtime.canbus import Frame, FrameReader, open_bus, quiet_socketcand_client_logs, send_frames
 from runtime.clock import (
     PeriodicLoop,
     PhaseRule,
@@ -61,13 +61,18 @@ from runtime.fleet import firmware_config
 from runtime.realtime import apply_or_exit
 from runtime.rigargs import RigArgs, StopRequest, parse_rig_args
 from runtime.scenario import GAIN_KEYS, load_scenario
-from runtime.timing import LatencyStats
+from runtime.timing import CpuSections, LatencyStats
 from runtime.tracelog import TraceWriter, trace_path
 from runtime.zenoh_setup import open_client
 
 NEIGHBOUR_WAIT_S = 5.0  # lockstep: a neighbour silent this long (wall) is given up as dead
 IDLE_EXIT_S = 10.0  # no SYNC this long beyond what the plant itself may wait: the plant is gone, stop
 MAVLINK_SERVICE_HZ = 100.0  # how often the ground link is serviced (simulated time)
+# A real-time cycle's CPU, by section (timing/robotK.json "cpu_per_cycle_us"): sleeping and waking;
+# reading the bus (frames decoded, the wait for a late sample); watching the drivers and taking the
+# neighbours' states; the control law; the command frames out; the trace; publishing this robot's
+# state (every exchange tick); the MAVLink ground link (at MAVLINK_SERVICE_HZ).
+CYCLE_SECTIONS = ("wake", "can_in", "neighbours_in", "law", "can_out", "trace", "neighbours_out", "mavlink")
 
 
 class FirmwareProcess:
@@ -96,6 +101,8 @@ class FirmwareProcess:
         self.frames = profile.firmware_frames(self.codec)
         quiet_socketcand_client_logs()
         self.bus = open_bus(args.bus_config(self.robot)) if bus is None else bus
+        self.reader = FrameReader(self.bus)  # every frame waiting in one read (runtime.canbus)
+        self._backlog: list[Frame] = []  # read with a SYNC, after it: the next call's
         self.session = open_client(args.router_port, credential=args.zenoh_credential()) if session is None else session
         self.link = NeighbourLink(self.session, self.robot, reliable=args.mode == "lockstep",
                                   cell_size_m=self.scenario.bounds.l_max_m)
@@ -128,6 +135,8 @@ class FirmwareProcess:
         self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
         self.trace = TraceWriter(trace_path(args.run_dir, self.robot), self.robot, self.config.period_ns)
         self.trace_cpu = LatencyStats()  # CPU time of recording each tick in the trace
+        self.cycle_cpu = CpuSections(CYCLE_SECTIONS, thread_cpu_ns)  # real time: where a cycle's CPU goes
+        self.cycles = 0  # real time: cycles the loop went through (computed or not)
 
     def _watch_drivers(self) -> None:
         """Hold while the drivers report an over-current, and tell the ground station."""
@@ -295,23 +304,30 @@ class FirmwareProcess:
 
     def _take_frames(self, timeout_s: float) -> Sync | None:
         """Lockstep: read frames until a SYNC arrives (returned) or the bus is quiet for ``timeout_s``."""
-        msg = self.bus.recv(timeout=timeout_s)
-        while msg is not None:
-            decoded = self.frames.accept(msg.arbitration_id, bytes(msg.data))
-            if isinstance(decoded, Sync):
-                self._sync_stamp_s = msg.timestamp
-                return decoded
-            self.gate.arrived(decoded)
-            if self.frames.is_feedback(decoded):
+        while True:
+            frames, self._backlog = self._backlog or self.reader.wait(timeout_s), []
+            if not frames:
+                return None
+            for index, (arb, data, stamp) in enumerate(frames):
+                decoded = self.frames.accept(arb, data)
+                if isinstance(decoded, Sync):
+                    self._sync_stamp_s = stamp
+                    self._backlog = frames[index + 1:]
+                    return decoded
+                self.gate.arrived(decoded)
+                if self.frames.is_feedback(decoded):
+                    self._feedback_rx_ns = monotonic_ns()
+
+    def _accept(self, frames: list[Frame]) -> None:
+        """Real time: take ``frames`` in order; the latest complete tick is then the newest one."""
+        for arb, data, _ in frames:
+            if self.frames.is_feedback(self.frames.accept(arb, data)):
                 self._feedback_rx_ns = monotonic_ns()
-            msg = self.bus.recv(timeout=timeout_s)
-        return None
 
     def _drain_frames(self) -> None:
-        """Real time: take every frame waiting, so the latest complete tick is the newest one."""
-        while (msg := self.bus.recv(timeout=0.0)) is not None:
-            if self.frames.is_feedback(self.frames.accept(msg.arbitration_id, bytes(msg.data))):
-                self._feedback_rx_ns = monotonic_ns()
+        """Real time: take every frame waiting."""
+        backlog, self._backlog = self._backlog, []
+        self._accept(backlog + self.reader.drain())
 
     def _await_sample(self, rule: PhaseRule, anchor_ns: int, cycle: int) -> None:
         """Real time, the phase rule: a cycle whose sample (plant tick ``cycle``) is not complete yet waits
@@ -322,11 +338,10 @@ class FirmwareProcess:
         until = rule.feedback_deadline_ns(anchor_ns, cycle)
         start = now = monotonic_ns()
         while now < until:
-            msg = self.bus.recv(timeout=(until - now) * 1e-9)
-            if msg is None:
+            frames = self.reader.wait((until - now) * 1e-9)
+            if not frames:
                 break
-            if self.frames.is_feedback(self.frames.accept(msg.arbitration_id, bytes(msg.data))):
-                self._feedback_rx_ns = monotonic_ns()
+            self._accept(frames)
             synced = self.frames.synced_sample
             if synced is not None and rule.behind(cycle, synced[0]) == 0:
                 self.feedback_wait.add(monotonic_ns() - start)
@@ -336,8 +351,9 @@ class FirmwareProcess:
             self.rig_late_feedback += 1
 
     def _send(self, right_v: float, left_v: float) -> None:
-        for arb, data in self.frames.command_frames(right_v, left_v, enable=self.core.armed):
-            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=self.codec.is_extended(arb)))
+        extended = self.codec.is_extended
+        send_frames(self.bus, [(arb, data, extended(arb))
+                               for arb, data in self.frames.command_frames(right_v, left_v, enable=self.core.armed)])
         if self._feedback_rx_ns:
             self.feedback_to_voltage.add(monotonic_ns() - self._feedback_rx_ns)
 
@@ -409,12 +425,17 @@ class FirmwareProcess:
         loop = PeriodicLoop(period, start_ns=rule.deadline_ns(anchor_ns, 0))
         last_tick = -1
         last_sample = None  # plant tick of the feedback used last (its SYNC follows it)
+        cpu = self.cycle_cpu
+        cpu.restart()
         for tick, deadline_ns, wake_ns in loop:
             if tick >= ticks or StopRequest.requested:
                 break
+            cpu.mark("wake")  # since the last cycle's end: the sleep's system calls and the wake-up
+            self.cycles += 1
             self.wake_lateness.add(wake_ns - deadline_ns)
             self._drain_frames()
             self._await_sample(rule, anchor_ns, tick)
+            cpu.mark("can_in")
             synced = self.frames.synced_sample  # the latest complete tick: both wheels, then its SYNC
             if synced is None:
                 continue
@@ -431,17 +452,23 @@ class FirmwareProcess:
             last_sample = sample_tick
             self._watch_drivers()
             neighbours = self._latest_states(tick)
+            cpu.mark("neighbours_in")
             start = monotonic_ns()
             out = self.core.step(tick, self.config.tick_time_s(tick), feedback, neighbours,
                                  dt_s=(tick - last_tick) * period * 1e-9 if last_tick >= 0 else None,
                                  feedback_dt_s=sample_dt)
             self.compute.add(monotonic_ns() - start)
             self.stale_neighbour_ticks += bool(self.core.lost_neighbours)
+            cpu.mark("law")
             self._send(out.right_v, out.left_v)
+            cpu.mark("can_out")
             self._record(tick, out, neighbours)
+            cpu.mark("trace")
             if tick // every != last_tick // every or last_tick < 0:
                 self._publish_state(tick, self.core.published_state())
+            cpu.mark("neighbours_out")
             self._service_ground(self.config.tick_time_s(tick))
+            cpu.mark("mavlink")
             last_tick = tick
             self.ticks_done = tick + 1
         self.overruns, self.skipped = loop.overruns, loop.skipped
@@ -475,6 +502,8 @@ class FirmwareProcess:
                                  else dataclasses.asdict(self.neighbour_faults.stats)),
             "mavlink_us": self.mavlink_time.summary(),
             "trace_cpu_us": self.trace_cpu.summary(),
+            "cycles": self.cycles if self.args.mode == "realtime" else None,
+            "cpu_per_cycle_us": self.cycle_cpu.summary(self.cycles) if self.args.mode == "realtime" else None,
             "mavlink": None if self.ground is None else {
                 "system_id": self.robot + 1, "stats": dataclasses.asdict(self.ground.vehicle.stats),
                 "actions": self.ground.applied, "armed": self.core.armed, "hold": self.core.hold,
