@@ -61,15 +61,16 @@ def zoh_matrices(f: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray
 class FleetDynamics:
     """Exact-step model of ``n`` robots with fixed true parameters, stepped robot by robot in one go.
 
-    Every per-robot quantity is an array with the robot on its first axis: the states ``(n, 6)``, the
-    step's matrices ``(n, rows, columns)``. A step is a handful of numpy calls whatever ``n``, and each of them
-    computes a robot's numbers from that robot's entries only, in an order that does not depend on
-    ``n`` or on the robot's place: elementwise operations, and products summed over one robot's
-    matrix row by ``np.einsum`` (numpy's own loop over that row; without ``optimize`` it never calls
-    BLAS, which groups a row's sums by column position, so that a robot's rows of a fleet-wide
-    product round differently in a smaller matrix). So a plant of some of a fleet's robots gives
-    their states bit for bit as the whole fleet's plant does (``tests/test_plant.py``), and costs
-    its share of the robots.
+    Every per-robot quantity is an array with the robot on its first axis: the states ``(n, 6)``,
+    the step's matrices ``(n, rows, columns)``. A step is a handful of numpy calls whatever ``n``,
+    and each of them computes a robot's numbers from that robot's entries only, in an order that
+    does not depend on ``n`` or on the robot's place: elementwise operations, and products summed
+    over one robot's matrix row by ``np.einsum`` (numpy's own loop over that row; without
+    ``optimize`` it never calls BLAS, which groups a row's sums by column position, so that a
+    robot's rows of a fleet-wide product round differently in a smaller matrix). So a plant of some
+    of a fleet's robots gives their states bit for bit as the whole fleet's plant does
+    (``tests/test_plant.py``), at a cost that grows with its own robots only (a few tens of
+    microseconds of numpy calls per step, plus about one per robot, measured on 5 and 16).
 
     Parameters
     ----------

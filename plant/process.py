@@ -24,8 +24,8 @@ how far the hosts' ticks drifted apart.
 ``--robots 0,1,2``: the plant of one host of a fleet spread over several (``hil.host``): the physics,
 drivers, buses and ``truth.csv`` columns of those robots only, the others' being another host's. Each
 robot's physics is computed from its own numbers only, so a plant of some robots gives their
-columns of the single-host plant bit for bit (``plant.dynamics``, ``tests/test_plant.py``), at the
-cost of its share of the robots.
+columns of the single-host plant bit for bit (``plant.dynamics``, ``tests/test_plant.py``), at a
+cost that grows with its own robots only.
 """
 
 from __future__ import annotations
