@@ -49,6 +49,7 @@ COMPILED: tuple[str, ...] = (
     "firmware_py.vesc_frames",
     "plant.driver",
     "plant.vesc",
+    "protocols.busload",
 )
 """Modules ``setup.py`` compiles: the per-tick pure maths and protocol state."""
 

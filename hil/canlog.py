@@ -32,7 +32,7 @@ from typing import Any, NamedTuple
 
 import can
 
-from hil.busload import BusLoadMeter
+from protocols.busload import BusLoadMeter
 from protocols.can_codec import CanCodecError, RobotCanCodec
 from protocols.vesc_codec import VescCanCodec
 from runtime.clock import monotonic_ns

@@ -401,7 +401,9 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     total_wall = time.monotonic() - start
     if launcher_cpu_s is not None:
         (out / "timing").mkdir(exist_ok=True)
-        (out / "timing" / "launcher.json").write_text(json.dumps({"cpu_s": launcher_cpu_s}) + "\n")
+        # the CPUs the rig's processes could run on: the machine-load check of the timing verdict
+        (out / "timing" / "launcher.json").write_text(
+            json.dumps({"cpu_s": launcher_cpu_s, "cpus": len(os.sched_getaffinity(0))}) + "\n")
     if outcome.scheduling is not None:
         (out / "timing").mkdir(exist_ok=True)
         (out / "timing" / "scheduling.json").write_text(json.dumps(outcome.scheduling, indent=2) + "\n")

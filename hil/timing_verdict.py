@@ -14,6 +14,17 @@ A real-time run has two sides, and a miss belongs to one of them:
   deadlines, does not overrun its period, turns feedback into a voltage
   within half a period, and the plant finds its new command on every tick.
 
+The machine is the rig's side too: on the rig, every robot's firmware,
+the plant and the medium share the host's CPUs, where on robots each
+controller has a processor of its own. Where the run recorded the CPUs it
+had (``timing/launcher.json``, ``cpus``), the rig's check **machine load**
+is the CPU time of every rig process per tick (``runtime.timing.cpu_per_tick_us``)
+over the period times those CPUs, at most 80 %: above it, as measured on
+a 2-core machine, processes wait for a CPU for tens of milliseconds at a
+time, all of them at once, and under ``--rt-policy fifo`` the kernel's RT
+throttling (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default)
+stops the real-time processes for the rest of its period.
+
 Limits scale with the period ``T`` (at 500 Hz: 0.5 ms and 1 ms, the
 figures of issue 13): the plant's tick lateness and CAN send p99 and a
 firmware's wake-up lateness p99 at most ``T/4``; feedback to voltage p99
@@ -41,7 +52,9 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["LIMITS", "timing_verdict", "verdict_lines"]
+from runtime.timing import cpu_per_tick_us
+
+__all__ = ["LIMITS", "machine_load", "timing_verdict", "verdict_lines"]
 
 LIMITS = {
     "plant_tick_lateness_p99": 0.25,  # x period
@@ -52,6 +65,7 @@ LIMITS = {
     "firmware_wake_lateness_p99": 0.25,  # x period
     "feedback_to_voltage_p99": 0.5,  # x period
     "missing_commands": 0.01,  # fraction of plant ticks
+    "machine_load": 0.8,  # fraction of the CPUs' time: every rig process's CPU per tick / (period x CPUs)
 }
 """The verdict's limits: fractions of the period, or of the ticks or cycles counted."""
 
@@ -65,6 +79,22 @@ def _fraction(count: object, total: object) -> float | None:
     if not isinstance(count, int | float) or not isinstance(total, int | float) or total <= 0:
         return None
     return float(count) / float(total)
+
+
+def machine_load(timing: dict[str, Any], period_ns: int) -> float | None:
+    """Every rig process's CPU time per tick over the period times the CPUs the run had; None where
+    the run recorded no CPU count or no process CPU time.
+
+    >>> machine_load({"plant": {"ticks": 10, "cpu_s": 0.01}, "robots": [{"robot": 0, "cpu_s": 0.02}],
+    ...               "launcher": {"cpu_s": 0.0, "cpus": 2}}, 2_000_000)
+    0.75
+    """
+    launcher = timing.get("launcher")
+    cpus = launcher.get("cpus") if isinstance(launcher, dict) else None
+    per_tick = cpu_per_tick_us(timing)
+    if not isinstance(cpus, int) or cpus <= 0 or not per_tick:
+        return None
+    return sum(us for _, us in per_tick) / (period_ns * 1e-3 * cpus)
 
 
 def _check(side: str, name: str, figure: float | None, limit: float, unit: str) -> dict[str, Any]:
@@ -106,6 +136,11 @@ def timing_verdict(timing: dict[str, Any], mode: str, period_ns: int) -> dict[st
         _check("rig", "plant late ticks", _fraction(plant.get("late_ticks"), ticks), LIMITS["plant_late_ticks"],
                "fraction"),
     ]
+    load = machine_load(timing, period_ns)
+    if load is not None:  # runs from before 2026-12-22 recorded no CPU count
+        cpus = timing["launcher"]["cpus"]
+        rig.append(_check("rig", f"machine load (every rig process, firmware included, on {cpus} CPUs)", load,
+                          LIMITS["machine_load"], "fraction"))
     firmware = []
     missing = plant.get("missing_commands") or []
     for r in robots:

@@ -83,7 +83,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, cast
 
-from hil.busload import BusLoadMeter
+from protocols.busload import BusLoadMeter
 from runtime.lifeline import follow_lifeline
 from runtime.realtime import RtError, add_rt_arguments, apply_or_exit, rt_settings_from
 
@@ -160,7 +160,7 @@ class ChannelStats:
     frames : int
         Data frames carried.
     bits : int
-        Their on-wire length with bit stuffing [bit] (see :mod:`hil.busload`).
+        Their on-wire length with bit stuffing [bit] (see :mod:`protocols.busload`).
     load_fraction : float
         ``bits / (bitrate * duration_s)`` [1]; above 1.0 the traffic would
         not fit on a real bus at that bit rate.

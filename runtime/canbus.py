@@ -221,8 +221,12 @@ def send_frames(bus: can.BusABC, frames: Sequence[tuple[int, bytes, bool]]) -> N
     ``sendall`` and, with ``tcp_tune``, a ``setsockopt(TCP_QUICKACK)`` after
     it: two system calls per frame, and with TCP_NODELAY one segment per
     frame (one wake-up of the medium and of every receiver per frame). Here
-    the batch goes out with one ``sendall``, then one ``TCP_QUICKACK`` as
-    its ``tcp_tune`` does: one segment and two system calls per batch. Each
+    the batch goes out with one ``sendall``: one segment and one system call
+    per batch. No ``TCP_QUICKACK``: with TCP_NODELAY on both ends (the
+    client's ``tcp_tune``, the medium's own) a delayed ACK holds back no
+    data, and left delayed it rides on the next frames sent the other way
+    (the command after the feedback) instead of costing a system call and a
+    segment of its own. Each
     frame is written as :func:`socketcand_send_text`, the text python-can's
     own ``send`` writes, character for character (tested against it), made
     without a ``can.Message`` per frame. Other interfaces (and a client
@@ -235,8 +239,6 @@ def send_frames(bus: can.BusABC, frames: Sequence[tuple[int, bytes, bool]]) -> N
             bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended))
         return
     sock.sendall("".join([socketcand_send_text(*frame) for frame in frames]).encode("ascii"))
-    if _QUICKACK is not None and getattr(bus, "_SocketCanDaemonBus__tcp_tune", False):
-        sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
 
 
 def socketcand_send_text(arbitration_id: int, data: bytes, extended: bool) -> str:
@@ -259,7 +261,8 @@ class FrameReader:
     its buffer is empty, calls ``select`` first and ``setsockopt`` after the
     read: with a tick's four or five frames and the final empty check, about
     a dozen system calls and five ``can.Message`` objects per tick. Here one
-    non-blocking ``recv`` takes whatever has arrived and one regular
+    non-blocking ``recv`` (no ``TCP_QUICKACK`` after it, as in
+    :func:`send_frames`) takes whatever has arrived and one regular
     expression parses every frame of it; what python-can's client had
     already buffered comes first, and an unfinished message goes back into
     its buffer, so ``bus.recv`` and a reader can take turns on one bus.
@@ -271,7 +274,6 @@ class FrameReader:
     def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
         self._sock = _socketcand_socket(bus)
-        self._tune = bool(getattr(bus, "_SocketCanDaemonBus__tcp_tune", False))
 
     def drain(self) -> list[Frame]:
         """Every frame that has arrived, in order; empty if none (never blocks)."""
@@ -303,8 +305,6 @@ class FrameReader:
             raise can.CanOperationError(f"Failed to receive: {exc}") from exc
         if not data:
             raise can.CanOperationError("Failed to receive: the socketcand server closed the connection")
-        if self._tune and _QUICKACK is not None:
-            self._sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
         return data.decode("ascii")
 
     def _take(self, text: str) -> list[Frame]:
@@ -351,4 +351,3 @@ def _socketcand_parser() -> Callable[[str], can.Message | None] | None:
 
 
 _FROM_ASCII = _socketcand_parser()
-_QUICKACK: int | None = getattr(socket, "TCP_QUICKACK", None)

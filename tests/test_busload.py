@@ -10,8 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-import hil.busload
-from hil.busload import (
+from protocols.busload import (
     BusLoadMeter,
     can_frame_bits,
     crc15,
@@ -205,7 +204,8 @@ def test_meter_rejects_bad_arguments() -> None:
 
 
 def test_module_is_pure() -> None:
-    tree = ast.parse(Path(hil.busload.__file__).read_text())
+    # the source, also when the build compiled the module
+    tree = ast.parse((Path(__file__).resolve().parents[1] / "protocols" / "busload.py").read_text())
     imported = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):

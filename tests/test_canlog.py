@@ -19,9 +19,9 @@ import can
 import pytest
 from can_helpers import recv_n
 
-from hil.busload import can_frame_bits
 from hil.canlog import KernelBusRecorder, decode_log, read_candump
 from hil.vcan_medium import READY_PREFIX, VcanMedium
+from protocols.busload import can_frame_bits
 from protocols.can_codec import (
     DriverFault,
     DriverState,

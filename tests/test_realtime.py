@@ -20,6 +20,7 @@ from proc_helpers import assert_all_gone, processes_naming
 
 from firmware_py.process import CYCLE_SECTIONS
 from hil.launcher import RigSetupError, check_rt_policy, run_rig
+from hil.timing_verdict import timing_verdict
 from plant.process import TICK_SECTIONS
 from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, probe, rt_plan
 from runtime.rigargs import RigArgs, parse_rig_args
@@ -151,6 +152,14 @@ def test_fifo_policy_runs_every_rig_process_as_planned(policy: str, tmp_path) ->
     assert sum(plant["cpu_per_tick_us"].values()) * plant["ticks"] * 1e-6 <= plant["cpu_s"] * 1.01
     # the launcher itself (its routers) kept the default scheduling
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    # the CPUs the run had, and the verdict's machine load on them: every process's CPU over period x CPUs
+    timing = outcome.record.timing
+    assert timing["launcher"]["cpus"] == len(os.sched_getaffinity(0))
+    verdict = timing_verdict(timing, "realtime", outcome.record.scenario.period_ns)
+    load = next(c for c in verdict["rig"]["checks"] if c["name"].startswith("machine load"))
+    total_s = sum(p["cpu_s"] for p in [timing["medium"], plant, timing["launcher"], *timing["robots"]])
+    assert load["figure"] == pytest.approx(total_s / (plant["ticks"] * 2e-3 * timing["launcher"]["cpus"]))
+    assert 0.0 < load["figure"] < 1.5
 
 
 @pytest.mark.slow

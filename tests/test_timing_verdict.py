@@ -80,6 +80,40 @@ def test_an_unrecorded_figure_is_not_judged_and_keeps_nothing() -> None:
     assert "plant tick lateness p99: not recorded" in "\n".join(verdict_lines(v))
 
 
+def _with_cpu(timing: dict[str, Any], cpu_us_per_tick: float, cpus: int) -> dict[str, Any]:
+    """Every process's CPU time: the total per tick split evenly over the medium, the plant, the
+    firmware and the launcher (which records the CPUs the run had)."""
+    ticks = timing["plant"]["ticks"]
+    each_s = cpu_us_per_tick * 1e-6 * ticks / (3 + len(timing["robots"]))
+    timing["plant"]["cpu_s"] = each_s
+    timing["medium"] = {"cpu_s": each_s}
+    timing["launcher"] = {"cpu_s": each_s, "cpus": cpus}
+    for r in timing["robots"]:
+        r["cpu_s"] = each_s
+    return timing
+
+
+def test_a_saturated_machine_is_the_rigs_miss() -> None:
+    # 3,300 us of CPU per 2 ms tick on 2 CPUs: 82.5 % of the machine, over 80 %
+    v = timing_verdict(_with_cpu(_timing(), 3_300.0, cpus=2), "realtime", PERIOD_NS)
+    assert not v["rig"]["kept"] and v["firmware"]["kept"]
+    assert _failed(v, "rig") == ["machine load (every rig process, firmware included, on 2 CPUs)"]
+    check = next(c for c in v["rig"]["checks"] if c["name"].startswith("machine load"))
+    assert check["figure"] == pytest.approx(0.825) and check["limit"] == 0.8
+    assert "machine load (every rig process, firmware included, on 2 CPUs): 82.50 % (limit 80.0 %)" \
+        in "\n".join(verdict_lines(v))
+    # the same processes on 4 CPUs: 41 %, kept; at 200 Hz on 2 CPUs: 33 %, kept
+    assert timing_verdict(_with_cpu(_timing(), 3_300.0, cpus=4), "realtime", PERIOD_NS)["rig"]["kept"]
+    assert timing_verdict(_with_cpu(_timing(), 3_300.0, cpus=2), "realtime", 5_000_000)["rig"]["kept"]
+
+
+def test_a_run_that_recorded_no_cpu_count_has_no_machine_load_check() -> None:
+    timing = _with_cpu(_timing(), 3_900.0, cpus=2)
+    del timing["launcher"]["cpus"]  # a run directory from before 2026-12-22
+    v = timing_verdict(timing, "realtime", PERIOD_NS)
+    assert v["rig"]["kept"] and not any(c["name"].startswith("machine load") for c in v["rig"]["checks"])
+
+
 @pytest.mark.parametrize("mode", ["lockstep", "inprocess"])
 def test_modes_without_deadlines_have_no_verdict(mode: str) -> None:
     v = timing_verdict(_timing(), mode, PERIOD_NS)

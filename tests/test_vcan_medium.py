@@ -21,8 +21,8 @@ import can
 import pytest
 from can_helpers import recv_n
 
-from hil.busload import can_frame_bits
 from hil.vcan_medium import READY_PREFIX, NonLoopbackHostError, VcanMedium, check_loopback_host
+from protocols.busload import can_frame_bits
 from runtime.canbus import BusConfig, BusConfigError, open_bus, quiet_socketcand_client_logs, vcan_available
 
 REPO = Path(__file__).resolve().parents[1]

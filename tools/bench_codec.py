@@ -13,11 +13,17 @@ frame of ``protocols/robot.dbc`` it prints microseconds per call of:
 
 and the ratios cantools/ours. The best of ``--repeat`` runs is reported.
 Before timing, it checks that both give the same bytes.
+
+Then the bus-load meter's bit count (``protocols.busload.can_frame_bits``,
+what the vcan medium runs on every frame) on the same frames, as this
+process imports it (compiled where the build is) and from its ``.py``
+source, after checking that both count the same bits.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import platform
 import timeit
 from collections.abc import Callable
@@ -25,6 +31,8 @@ from functools import partial
 
 import cantools
 
+import formation_sil_native
+import protocols.busload
 from protocols.can_codec import (
     CanMessage,
     DriverFault,
@@ -96,6 +104,36 @@ def main(argv: list[str] | None = None) -> None:
     means = [total / count for total in totals]
     print(f"{'mean':<20}" + "".join(f"{figure:>14.2f}" for figure in means)
           + f"{means[2] / means[0]:>13.1f}x{means[3] / means[1]:>13.1f}x")
+    frames = [codec.encode(message) for _, message, _ in sample_frames()]
+    bench_bit_count([(frame_id, data, codec.is_extended(frame_id)) for frame_id, data in frames],
+                    args.number, args.repeat)
+
+
+def _busload_from_source() -> object:
+    """``protocols.busload`` loaded from its ``.py`` file under another name (never the extension)."""
+    path = formation_sil_native.source_path("protocols.busload")
+    spec = importlib.util.spec_from_file_location("_busload_source", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def bench_bit_count(frames: list[tuple[int, bytes, bool]], number: int, repeat: int) -> None:
+    """us per frame of the bus-load bit count, as imported and from the source."""
+    source = _busload_from_source()
+    imported = protocols.busload.can_frame_bits
+    from_source = source.can_frame_bits  # type: ignore[attr-defined]
+    if [imported(*f) for f in frames] != [from_source(*f) for f in frames]:
+        raise SystemExit("protocols.busload: the imported and the source bit counts disagree")
+
+    def count(function: Callable[[int, bytes, bool], int]) -> Callable[[], object]:
+        return lambda: [function(*f) for f in frames]
+
+    figures = [best_us(count(f), number // 10 or 1, repeat) / len(frames) for f in (imported, from_source)]
+    print(f"\nbus-load bit count (protocols.busload.can_frame_bits), us per frame over these {len(frames)} frames: "
+          f"as imported ({formation_sil_native.status()}) {figures[0]:.2f}, from the source {figures[1]:.2f} "
+          f"({figures[1] / figures[0]:.1f}x)")
 
 
 if __name__ == "__main__":

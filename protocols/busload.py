@@ -24,8 +24,10 @@ Without stuffing a frame is ``47 + 8 * DLC`` (standard) or ``67 + 8 * DLC``
 
 The CRC is CRC-15/CAN (polynomial 0x4599, initial value 0, no reflection).
 Both the CRC and the stuff-bit count are table driven (one table step per
-byte) and the header part is cached per (identifier, DLC): about 2 us per
-frame, so the vcan medium can meter every frame on its hot path.
+byte) and the header part is cached per (identifier, DLC), so the vcan
+medium can meter every frame on its hot path: 0.5 us per frame compiled
+(the build compiles this module, ``formation_sil_native``), 2.3 us as
+pure Python, measured with ``python -m tools.bench_codec`` on 2026-12-22.
 
 >>> can_frame_bits(0x123, b"")
 48
