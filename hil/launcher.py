@@ -49,7 +49,17 @@ from hil.rundir import read_truth_csv
 from runtime.canbus import vcan_available
 from runtime.faults import CRASH_EXIT_CODE, CrashSchedule
 from runtime.lifeline import Interrupted, Lifeline
-from runtime.realtime import RtError, RtSettings, observe, probe, rt_plan
+from runtime.realtime import (
+    RtError,
+    RtPermissionError,
+    RtSettings,
+    lower_threads,
+    observe,
+    probe,
+    raise_threads,
+    rt_plan,
+    zenoh_threads,
+)
 from runtime.rigargs import COMMAND_TIMEOUT_S, READY_TIMEOUT_S, RigArgs
 from runtime.scenario import Scenario
 from runtime.zenoh_setup import (
@@ -209,6 +219,18 @@ def check_rig_faults(scenario: Scenario, mode: str) -> None:
                             "restarted firmware rejoins at its restart tick; real time has no such tick)")
 
 
+def _observe_threads(tids: list[int]) -> dict[str, Any]:
+    """How this process's threads ``tids`` are scheduled: ``{"threads", "policies", "priorities"}``."""
+    seen = []
+    for tid in tids:
+        try:
+            seen.append(observe(tid))
+        except (ProcessLookupError, PermissionError):
+            continue
+    return {"threads": len(seen), "policies": sorted({s["policy"] for s in seen}),
+            "priorities": sorted({s["priority"] for s in seen})}
+
+
 def check_rt_policy(policy: str) -> dict[str, RtSettings | None] | None:
     """The real-time plan of ``--rt-policy`` (``runtime.realtime.rt_plan``), checked in a child
     process like the rig's (same user, capabilities and limits) before anything starts.
@@ -316,7 +338,14 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             mavlink_router = MavlinkRouter(ground_port=scenario.mavlink.ground_port,
                                            tlog_dir=out / "mavlink").start()
         with nullcontext(router) if router is not None else ZenohRouter(security=security) as hub:
+            router_rt = plan["router"] if plan else None
             try:
+                if router_rt is not None:  # the router's threads above the firmware (runtime.realtime)
+                    try:
+                        raise_threads(zenoh_threads(), router_rt.priority)
+                    except RtPermissionError as exc:
+                        raise RigSetupError(f"--rt-policy {rt_policy}: the Zenoh router's threads: "
+                                            f"{exc.strerror}") from None
                 args = RigArgs(scenario=out / "scenario.toml", run_dir=out, mode=mode, router_port=hub.port,
                                can_interface="socketcan" if use_kernel else "socketcand", can_port=can_port,
                                channel_prefix="vcan",
@@ -367,7 +396,10 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                             seen[child.name] = observe(child.pid)
                         except (ProcessLookupError, PermissionError):
                             seen[child.name] = None  # gone meanwhile
+                    if router_rt is not None:  # and the router's threads Zenoh started since (its
+                        raise_threads(zenoh_threads(), router_rt.priority)  # runtimes start as links come)
                     outcome.scheduling = {"policy": rt_policy, "observed": seen,
+                                          "zenoh_router_threads": _observe_threads(zenoh_threads()),
                                           "plan": None if plan is None else {
                                               role: None if s is None else dataclasses.asdict(s)
                                               for role, s in plan.items()}}
@@ -382,6 +414,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                 # router is gone can hang closing its Zenoh session past the stop timeout (the likely
                 # cause of a SIGTERMed run on a loaded machine that lost its truth.csv).
                 _stop_all(children)
+                if router_rt is not None:  # this process as it was (a test's, a benchmark's, an agent's)
+                    lower_threads(zenoh_threads())
     except KeyboardInterrupt as exc:
         how = exc if isinstance(exc, Interrupted) else Interrupted(signal.SIGINT)
         outcome.interrupted = how.signum

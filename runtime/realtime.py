@@ -7,10 +7,18 @@ medium and the plant each on a CPU of its own where there are two or more
 (:func:`rt_plan`). Each process applies its own settings first thing in
 ``main`` (:func:`apply_rt_settings`), before it opens a bus or a Zenoh
 session, so every thread it starts later (Zenoh's runtime, python-can's)
-inherits the policy. The launcher itself (the Zenoh and MAVLink routers,
-the supervision) stays ``SCHED_OTHER``: the neighbour exchange runs at
-tens of hertz with a staleness limit of half a second, and a router that
-may run only when no rig process is runnable cannot hold a tick back.
+inherits the policy. The launcher itself (the MAVLink router, the
+supervision) stays ``SCHED_OTHER``, but with ``fifo`` the threads of its
+Zenoh router (Zenoh's runtime workers, :func:`zenoh_threads`) run under
+``SCHED_FIFO`` at :data:`FIFO_PRIORITIES` ``["router"]``, just above the
+firmware, for the run (:func:`raise_threads`, :func:`lower_threads`): the
+router is the network between the robots, and below a saturating set of
+real-time processes it ran only when the kernel's RT throttling let
+ordinary work run, up to most of a second later. Measured here (30 s,
+``--rt-policy fifo``, the router at the default policy, 2026-12-22): no
+neighbour state reached robots 1-3 for 0.7 s, their states were flagged
+lost for about 100 ticks, and the formation error after 20 s peaked at
+6.9 cm against the 2 cm of objective (iii).
 
 Why this order (:data:`FIFO_PRIORITIES`): the medium is the bus and the
 plant is the motor drivers, encoders and physics; on a robot they are
@@ -52,6 +60,7 @@ import argparse
 import ctypes
 import errno
 import os
+import re
 import resource
 import subprocess
 import sys
@@ -67,10 +76,13 @@ __all__ = [
     "add_rt_arguments",
     "apply_or_exit",
     "apply_rt_settings",
+    "lower_threads",
     "observe",
     "probe",
+    "raise_threads",
     "rt_plan",
     "rt_settings_from",
+    "zenoh_threads",
 ]
 
 POLICIES = ("none", "fifo", "fifo-rig")
@@ -78,7 +90,7 @@ POLICIES = ("none", "fifo", "fifo-rig")
 and every firmware) or ``fifo-rig`` (the medium and the plant only: the firmware, the code under test,
 keeps the default scheduling and competes with the machine's other work as it would with nothing done)."""
 
-FIFO_PRIORITIES = {"medium": 45, "plant": 44, "firmware": 40}
+FIFO_PRIORITIES = {"medium": 45, "plant": 44, "router": 41, "firmware": 40}
 """SCHED_FIFO priority of each kind of rig process (1..99, higher runs first); see the module notes."""
 
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4  # <sys/mman.h>
@@ -127,8 +139,9 @@ class RtSettings:
 
 
 def rt_plan(policy: str, cpu_count: int | None) -> dict[str, RtSettings | None] | None:
-    """Settings per kind of process (``medium``, ``plant``, ``firmware``) for ``policy``; None for ``none``
-    (and for the firmware with ``fifo-rig``: the default scheduling).
+    """Settings per kind of process (``medium``, ``plant``, ``firmware``) and for the launcher's Zenoh
+    router threads (``router``) for ``policy``; None for ``none`` (and for the firmware and the router
+    with ``fifo-rig``: the default scheduling, as the firmware's own Zenoh threads have then).
 
     With two or more CPUs the medium runs on the last CPU and the plant on
     the first, each never beside the other: the plant's frames go out on one
@@ -151,7 +164,62 @@ def rt_plan(policy: str, cpu_count: int | None) -> dict[str, RtSettings | None] 
         "medium": RtSettings(FIFO_PRIORITIES["medium"], (n - 1,) if pinned else None),
         "plant": RtSettings(FIFO_PRIORITIES["plant"], (0,) if pinned else None),
         "firmware": RtSettings(FIFO_PRIORITIES["firmware"], None) if policy == "fifo" else None,
+        # threads of the launcher's process: no memory lock (that would be the whole launcher's)
+        "router": RtSettings(FIFO_PRIORITIES["router"], None, lock_memory=False) if policy == "fifo" else None,
     }
+
+
+_ZENOH_THREAD = re.compile(r"(app|acc|tx|rx|net)-[0-9]+")
+"""Zenoh's runtime workers, one tokio runtime per role (application, accept, transmit, receive, network),
+as zenoh 1.x names their threads."""
+
+
+def zenoh_threads() -> list[int]:
+    """Thread ids of this process's Zenoh runtime workers (by thread name, ``/proc/self/task``); empty
+    before the first Zenoh session of the process opened them."""
+    tids = []
+    for entry in os.scandir("/proc/self/task"):
+        try:
+            with open(f"{entry.path}/comm", encoding="utf-8", errors="replace") as comm:
+                name = comm.read().strip()
+        except OSError:  # ended meanwhile
+            continue
+        if _ZENOH_THREAD.fullmatch(name):
+            tids.append(int(entry.name))
+    return sorted(tids)
+
+
+def raise_threads(tids: list[int], priority: int) -> list[int]:
+    """Put threads ``tids`` of this process under SCHED_FIFO at ``priority``; returns those changed (a
+    thread that ended meanwhile is skipped). Threads they start later inherit it.
+
+    Raises
+    ------
+    RtPermissionError
+        If SCHED_FIFO is not permitted (nothing is left changed).
+    """
+    changed = []
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except ProcessLookupError:
+            continue
+        except PermissionError as exc:
+            lower_threads(changed)
+            raise RtPermissionError(exc.errno, f"SCHED_FIFO at priority {priority} refused (EPERM): needs "
+                                               f"CAP_SYS_NICE or RLIMIT_RTPRIO >= {priority} "
+                                               f"(ulimit -r; now {_rtprio_limit()})") from None
+        changed.append(tid)
+    return changed
+
+
+def lower_threads(tids: list[int]) -> None:
+    """Threads ``tids`` of this process back to the default scheduling (SCHED_OTHER), those still there."""
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except ProcessLookupError:
+            continue
 
 
 def _cpu_list(text: str) -> tuple[int, ...]:

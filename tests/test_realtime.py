@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -22,7 +23,7 @@ from firmware_py.process import CYCLE_SECTIONS
 from hil.launcher import RigSetupError, check_rt_policy, run_rig
 from hil.timing_verdict import timing_verdict
 from plant.process import TICK_SECTIONS
-from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, probe, rt_plan
+from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, probe, rt_plan, zenoh_threads
 from runtime.rigargs import RigArgs, parse_rig_args
 from runtime.scenario import load_scenario
 from tools.bench_realtime import figures, start_hogs, stop_hogs
@@ -52,19 +53,39 @@ def test_plan_puts_the_medium_and_plant_above_the_firmware_and_each_on_its_own_c
     assert rt_plan("none", 2) is None
     plan = rt_plan("fifo", 2)
     assert plan is not None
-    assert plan["medium"].priority > plan["plant"].priority > plan["firmware"].priority >= 1
+    assert plan["medium"].priority > plan["plant"].priority > plan["router"].priority > plan["firmware"].priority >= 1
     assert max(s.priority for s in plan.values()) < 50  # below the kernel's threaded interrupts
     assert plan["medium"].cpus == (1,) and plan["plant"].cpus == (0,) and plan["firmware"].cpus is None
-    assert all(s.lock_memory for s in plan.values())
+    assert all(s.lock_memory for role, s in plan.items() if role != "router")  # the router: threads of the launcher
+    assert plan["router"].cpus is None and not plan["router"].lock_memory
     single = rt_plan("fifo", 1)
     assert single is not None and all(s.cpus is None for s in single.values())  # nothing to pin apart
     rig_only = rt_plan("fifo-rig", 2)
     assert rig_only is not None and rig_only["firmware"] is None  # the code under test keeps the default
+    assert rig_only["router"] is None  # as the firmware's own Zenoh threads then
     assert rig_only["medium"] == plan["medium"] and rig_only["plant"] == plan["plant"]
     with pytest.raises(RtError, match="--rt-policy"):
         rt_plan("rr", 2)
     with pytest.raises(RtError, match="1..99"):
         RtSettings(0)
+
+
+@pytest.mark.skipif(not _permitted(), reason="SCHED_FIFO is not permitted to this process")
+def test_zenoh_threads_are_found_raised_and_put_back() -> None:
+    from runtime.realtime import lower_threads, raise_threads
+    from runtime.zenoh_setup import ZenohRouter
+
+    with ZenohRouter():
+        tids = zenoh_threads()
+        assert len(tids) >= 2 and threading.get_native_id() not in tids  # the workers, not this thread
+        try:
+            assert raise_threads(tids, 41) == tids
+            assert {os.sched_getscheduler(t) for t in tids} == {os.SCHED_FIFO}
+            assert {os.sched_getparam(t).sched_priority for t in tids} == {41}
+            assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the calling thread is left as it was
+        finally:
+            lower_threads(zenoh_threads())
+        assert {os.sched_getscheduler(t) for t in zenoh_threads()} == {os.SCHED_OTHER}
 
 
 def test_settings_travel_on_the_rig_processes_command_line() -> None:
@@ -139,6 +160,15 @@ def test_fifo_policy_runs_every_rig_process_as_planned(policy: str, tmp_path) ->
         if settings.cpus is not None:
             assert seen[name]["cpus"] == sorted(settings.cpus)
         assert seen[name]["locked_kb"] > 50_000  # mlockall took: every mapping (a Python process maps 100s of MB)
+    # the launcher's Zenoh router threads: above the firmware with fifo, the default with fifo-rig
+    router = outcome.scheduling["zenoh_router_threads"]
+    assert router["threads"] >= 2  # zenoh's runtime workers, found by name
+    if policy == "fifo":
+        assert router["policies"] == ["SCHED_FIFO"] and router["priorities"] == [plan["router"].priority]
+        assert plan["router"].priority == plan["firmware"].priority + 1 and not plan["router"].lock_memory
+    else:
+        assert plan["router"] is None and router["policies"] == ["SCHED_OTHER"]
+    assert {os.sched_getscheduler(tid) for tid in zenoh_threads()} == {os.SCHED_OTHER}  # put back after the run
     assert outcome.record is not None
     assert outcome.record.timing["scheduling"]["observed"] == seen  # into summary.json's timing
     for robot in outcome.record.timing["robots"]:  # where a cycle's CPU went, section by section
