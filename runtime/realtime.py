@@ -198,7 +198,7 @@ def raise_threads(tids: list[int], priority: int) -> list[int]:
     RtPermissionError
         If SCHED_FIFO is not permitted (nothing is left changed).
     """
-    changed = []
+    changed: list[int] = []
     for tid in tids:
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))

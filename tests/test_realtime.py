@@ -219,4 +219,9 @@ def test_the_benchmark_reports_the_worst_robot_and_each_sides_verdict() -> None:
                          for k in range(2)]}
     f = figures(timing, 2_000_000)
     assert (f["missing"], f["overruns"], f["wake_p99"], f["plant_late"]) == (3.0, 0.4, 101.0, 0.2)
+    assert f["neighbour_lost"] == 0.0 and f["machine_load"] is None  # no partner lost; no CPU count recorded
+    timing["robots"][1]["stale_neighbour_ticks"] = 25
+    timing["plant"]["cpu_s"], timing["launcher"] = 1.5, {"cpu_s": 0.5, "cpus": 2}  # 2 ms per 2 ms tick, 2 CPUs
+    f = figures(timing, 2_000_000)
+    assert f["neighbour_lost"] == 2.5 and f["machine_load"] == pytest.approx(50.0)
     assert f["rig_kept"] is False and f["firmware_kept"] is False  # 0.2 % late ticks; robot 1 missing 3 %

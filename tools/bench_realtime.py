@@ -17,7 +17,12 @@ with their targets, the timing verdict of each side
 Figures (worst over the robots): plant ticks without a new command from a
 robot, firmware overruns, wake-up lateness p99, feedback-to-voltage p99;
 the rig's own: plant tick lateness p99, the plant's CAN send of a tick
-p99, late plant ticks, cycles whose feedback the rig delivered late.
+p99, late plant ticks, cycles whose feedback the rig delivered late, and
+the machine load (every rig process's CPU over period x CPUs, the
+verdict's check); then what the timing did to the control: the ticks on
+which a robot had a partner's state lost (its ``stale_neighbour_ticks``)
+and objective (iii), the worst distance error in its window (a run
+shorter than the window is not evaluated).
 
 The SCHED_FIFO runs hold both CPUs above every ordinary process for their
 duration (the kernel's RT throttling keeps 5 % for the rest): other work
@@ -39,7 +44,8 @@ from typing import Any
 
 import formation_sil_native
 from hil.launcher import RigSetupError, check_rt_policy, run_rig
-from hil.timing_verdict import timing_verdict
+from hil.metrics import evaluate
+from hil.timing_verdict import machine_load, timing_verdict
 from runtime.scenario import load_scenario
 
 HOG = "import time\nend = time.monotonic() + {s}\nwhile time.monotonic() < end:\n    pass\n"
@@ -64,6 +70,18 @@ def _p99(stats: Any) -> float:
     return float(stats["p99_us"]) if isinstance(stats, dict) and stats.get("p99_us") is not None else float("nan")
 
 
+def _percent(value: float | None) -> str:
+    return "not recorded" if value is None else f"{value:.1f} %"
+
+
+def _metres(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4f} m"
+
+
+def _verdict(passed: bool | None) -> str:
+    return "not evaluated" if passed is None else "pass" if passed else "fail"
+
+
 def figures(timing: dict[str, Any], period_ns: int) -> dict[str, Any]:
     """The issue's figures of one real-time run (worst robot), the rig's own, and the verdict."""
     plant, robots = timing["plant"], timing["robots"]
@@ -78,6 +96,8 @@ def figures(timing: dict[str, Any], period_ns: int) -> dict[str, Any]:
         "plant_send_p99": _p99(plant.get("can_send_us")),
         "plant_late": 100 * plant.get("late_ticks", 0) / ticks,
         "rig_late_feedback": max(100 * r.get("rig_late_feedback_cycles", 0) / r["ticks"] for r in robots),
+        "neighbour_lost": max(100 * r.get("stale_neighbour_ticks", 0) / r["ticks"] for r in robots),
+        "machine_load": None if (load := machine_load(timing, period_ns)) is None else 100 * load,
         "rig_kept": verdict["rig"]["kept"], "firmware_kept": verdict["firmware"]["kept"],
     }
 
@@ -120,18 +140,22 @@ def main(argv: list[str] | None = None) -> int:
             if outcome.record is None or outcome.failure:
                 print(f"run ({policy}, hog {'on' if hog else 'off'}) failed: {outcome.failure}", file=sys.stderr)
                 return 1
-            rows.append((policy, hog, load, figures(outcome.record.timing, scenario.period_ns)))
+            formation = evaluate(scenario, outcome.record.truth)["objectives"]["iii_formation"]
+            rows.append((policy, hog, load, {**figures(outcome.record.timing, scenario.period_ns),
+                                             "iii": formation["pass"], "e_l": formation["max_distance_error_m"]}))
             time.sleep(2.0)  # let the load settle between runs
     print("\n| policy | CPU hog | load avg before (1/5/15 min) | plant ticks without a new command | firmware "
           "overruns | wake-up lateness p99 | feedback->voltage p99 | plant tick lateness p99 | plant CAN send "
-          "p99 | late plant ticks | feedback late (rig) | rig kept | firmware kept |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "p99 | late plant ticks | feedback late (rig) | machine load | rig kept | firmware kept | ticks with a "
+          "neighbour lost | (iii) worst e_l in its window |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for policy, hog, load, f in rows:
         print(f"| {policy} | {'on' if hog else 'off'} | {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} "
               f"| {f['missing']:.2f} % | {f['overruns']:.2f} % | {f['wake_p99']:.0f} us | {f['f2v_p99']:.0f} us "
               f"| {f['plant_late_p99']:.0f} us | {f['plant_send_p99']:.0f} us | {f['plant_late']:.2f} % "
-              f"| {f['rig_late_feedback']:.2f} % | {'yes' if f['rig_kept'] else 'no'} "
-              f"| {'yes' if f['firmware_kept'] else 'no'} |")
+              f"| {f['rig_late_feedback']:.2f} % | {_percent(f['machine_load'])} | {'yes' if f['rig_kept'] else 'no'} "
+              f"| {'yes' if f['firmware_kept'] else 'no'} | {f['neighbour_lost']:.2f} % | {_metres(f['e_l'])} "
+              f"({_verdict(f['iii'])}) |")
     print(f"\ntargets (issue 13, with the policy): plant ticks without a new command <= {TARGETS['missing']} %, "
           f"overruns <= {TARGETS['overruns']} %, wake-up lateness p99 <= {TARGETS['wake_p99']:.0f} us, "
           f"feedback->voltage p99 <= {TARGETS['f2v_p99']:.0f} us (worst robot each)")
