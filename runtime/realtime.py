@@ -10,15 +10,20 @@ session, so every thread it starts later (Zenoh's runtime, python-can's)
 inherits the policy. The launcher itself (the MAVLink router, the
 supervision) stays ``SCHED_OTHER``, but with ``fifo`` the threads of its
 Zenoh router (Zenoh's runtime workers, :func:`zenoh_threads`) run under
-``SCHED_FIFO`` at :data:`FIFO_PRIORITIES` ``["router"]``, just above the
-firmware, for the run (:func:`raise_threads`, :func:`lower_threads`): the
-router is the network between the robots, and below a saturating set of
-real-time processes it ran only when the kernel's RT throttling let
-ordinary work run, up to most of a second later. Measured here (30 s,
-``--rt-policy fifo``, the router at the default policy, 2026-12-22): no
-neighbour state reached robots 1-3 for 0.7 s, their states were flagged
-lost for about 100 ticks, and the formation error after 20 s peaked at
-6.9 cm against the 2 cm of objective (iii).
+``SCHED_FIFO`` at :data:`FIFO_PRIORITIES` ``["router"]``, the firmware's,
+for the run (:func:`raise_threads`, :func:`lower_threads`): the router is
+the network between the robots, and below a saturating set of real-time
+processes it ran only when the kernel's RT throttling let ordinary work
+run, up to most of a second later. Measured here (30 s, ``--rt-policy
+fifo``, the router at the default policy, 2026-12-22): no neighbour state
+reached robots 1-3 for 0.7 s, their states were flagged lost for about
+100 ticks, and the formation error after 20 s peaked at 6.9 cm against the
+2 cm of objective (iii). At the firmware's priority, not above it: in the
+firmware's class it waits at most for the cycles queued before it, and it
+never preempts a firmware mid-cycle (each preemption costs the preempted
+cycle its caches): three interleaved pairs of runs gave overruns of
+0.9-3.2 % at 40 against 5.0-6.8 % at 41, both without a lost state (README,
+"Real-time runs").
 
 Why this order (:data:`FIFO_PRIORITIES`): the medium is the bus and the
 plant is the motor drivers, encoders and physics; on a robot they are
@@ -90,7 +95,7 @@ POLICIES = ("none", "fifo", "fifo-rig")
 and every firmware) or ``fifo-rig`` (the medium and the plant only: the firmware, the code under test,
 keeps the default scheduling and competes with the machine's other work as it would with nothing done)."""
 
-FIFO_PRIORITIES = {"medium": 45, "plant": 44, "router": 41, "firmware": 40}
+FIFO_PRIORITIES = {"medium": 45, "plant": 44, "router": 40, "firmware": 40}
 """SCHED_FIFO priority of each kind of rig process (1..99, higher runs first); see the module notes."""
 
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4  # <sys/mman.h>

@@ -53,7 +53,8 @@ def test_plan_puts_the_medium_and_plant_above_the_firmware_and_each_on_its_own_c
     assert rt_plan("none", 2) is None
     plan = rt_plan("fifo", 2)
     assert plan is not None
-    assert plan["medium"].priority > plan["plant"].priority > plan["router"].priority > plan["firmware"].priority >= 1
+    assert plan["medium"].priority > plan["plant"].priority > plan["firmware"].priority >= 1
+    assert plan["router"].priority == plan["firmware"].priority  # in the firmware's class, never preempting it
     assert max(s.priority for s in plan.values()) < 50  # below the kernel's threaded interrupts
     assert plan["medium"].cpus == (1,) and plan["plant"].cpus == (0,) and plan["firmware"].cpus is None
     assert all(s.lock_memory for role, s in plan.items() if role != "router")  # the router: threads of the launcher
@@ -79,9 +80,9 @@ def test_zenoh_threads_are_found_raised_and_put_back() -> None:
         tids = zenoh_threads()
         assert len(tids) >= 2 and threading.get_native_id() not in tids  # the workers, not this thread
         try:
-            assert raise_threads(tids, 41) == tids
+            assert raise_threads(tids, 40) == tids
             assert {os.sched_getscheduler(t) for t in tids} == {os.SCHED_FIFO}
-            assert {os.sched_getparam(t).sched_priority for t in tids} == {41}
+            assert {os.sched_getparam(t).sched_priority for t in tids} == {40}
             assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the calling thread is left as it was
         finally:
             lower_threads(zenoh_threads())
@@ -165,7 +166,7 @@ def test_fifo_policy_runs_every_rig_process_as_planned(policy: str, tmp_path) ->
     assert router["threads"] >= 2  # zenoh's runtime workers, found by name
     if policy == "fifo":
         assert router["policies"] == ["SCHED_FIFO"] and router["priorities"] == [plan["router"].priority]
-        assert plan["router"].priority == plan["firmware"].priority + 1 and not plan["router"].lock_memory
+        assert plan["router"].priority == plan["firmware"].priority and not plan["router"].lock_memory
     else:
         assert plan["router"] is None and router["policies"] == ["SCHED_OTHER"]
     assert {os.sched_getscheduler(tid) for tid in zenoh_threads()} == {os.SCHED_OTHER}  # put back after the run
