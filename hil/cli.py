@@ -275,7 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "0 <= T < duration")
     run.add_argument("--rt-policy", choices=["none", "fifo", "fifo-rig"], default="none",
                      help="rig modes: fifo runs the CAN medium, the plant and every firmware under SCHED_FIFO "
-                          "(medium and plant above the firmware), memory locked, medium and plant each on a CPU "
+                          "(medium and plant above the firmware, the launcher's Zenoh router threads at the "
+                          "firmware's priority), memory locked, medium and plant each on a CPU "
                           "of its own; fifo-rig the medium and the plant only (the firmware keeps the default); "
                           "exits 2 where that is not permitted (needs CAP_SYS_NICE or ulimit -r, "
                           "CAP_IPC_LOCK or ulimit -l). Default none: the kernel's default scheduling")

@@ -340,7 +340,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
         with nullcontext(router) if router is not None else ZenohRouter(security=security) as hub:
             router_rt = plan["router"] if plan else None
             try:
-                if router_rt is not None:  # the router's threads above the firmware (runtime.realtime)
+                if router_rt is not None:  # the router's threads at the firmware's priority (runtime.realtime)
                     try:
                         raise_threads(zenoh_threads(), router_rt.priority)
                     except RtPermissionError as exc:

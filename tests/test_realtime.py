@@ -181,7 +181,7 @@ def test_fifo_policy_runs_every_rig_process_as_planned(policy: str, tmp_path) ->
     plant = outcome.record.timing["plant"]
     assert set(plant["cpu_per_tick_us"]) == set(TICK_SECTIONS) and min(plant["cpu_per_tick_us"].values()) > 0
     assert sum(plant["cpu_per_tick_us"].values()) * plant["ticks"] * 1e-6 <= plant["cpu_s"] * 1.01
-    # the launcher itself (its routers) kept the default scheduling
+    # the launcher's own thread (its supervision) kept the default scheduling
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
     # the CPUs the run had, and the verdict's machine load on them: every process's CPU over period x CPUs
     timing = outcome.record.timing
