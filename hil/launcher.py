@@ -62,6 +62,8 @@ from runtime.realtime import (
 )
 from runtime.rigargs import COMMAND_TIMEOUT_S, READY_TIMEOUT_S, RigArgs
 from runtime.scenario import Scenario
+from runtime.timing import machine_stalls
+from runtime.tracelog import read_traces
 from runtime.zenoh_setup import (
     PLANT_PRINCIPAL,
     CredentialFiles,
@@ -549,6 +551,12 @@ def collect_timing(out: Path, scenario: Scenario) -> dict[str, Any]:
         path = out / "timing" / f"{name}.json"
         if path.exists():
             timing[name] = json.loads(path.read_text())
+    plant = timing.get("plant")
+    if isinstance(plant, dict) and plant.get("mode") == "realtime":  # lockstep waits by design
+        traces, _unusable = read_traces(out, scenario.robot_count)  # a killed firmware's: what it completed
+        if traces:
+            timing["machine_stalls"] = machine_stalls([t.wall_ns for t in traces.values()],
+                                                      [t.t_ns for t in traces.values()], scenario.period_ns)
     stats_file = out / "can" / "bus_stats.json"
     if stats_file.exists():
         stats = json.loads(stats_file.read_text())

@@ -132,7 +132,7 @@ from protocols.firmware_trace import FirmwareTrace, TickFlags
 from protocols.neighbour import NeighbourState, NeighbourStatus
 from runtime.driver_profiles import driver_profile
 from runtime.scenario import Scenario
-from runtime.tracelog import TraceError, read_trace, trace_path
+from runtime.tracelog import read_traces
 
 __all__ = ["DEFAULT_NAME", "LAYOUT_RESOURCE", "SCENE_RATE_HZ", "layout_path", "main", "write_mcap"]
 
@@ -777,19 +777,11 @@ class _BusExport:
 # --------------------------------------------------------------------------- firmware traces
 
 def _read_traces(run: Path, robots: int) -> dict[int, FirmwareTrace]:
-    """Every firmware trace the run directory holds (``trace/robotK.trace``), by robot."""
-    found = {}
-    for k in range(robots):
-        path = trace_path(run, k)
-        if not path.is_file():
-            continue
-        try:
-            trace = read_trace(path)
-        except (OSError, TraceError) as exc:
-            raise RunDirectoryError(f"{path}: cannot be read: {exc}") from None
-        if trace.robot != k:
-            raise RunDirectoryError(f"{path}: the trace of robot {trace.robot}, not robot {k}")
-        found[k] = trace
+    """Every firmware trace the run directory holds (``trace/robotK.trace``), by robot; one that is
+    there but cannot be used is the run directory's error."""
+    found, problems = read_traces(run, robots)
+    for path, why in problems.items():
+        raise RunDirectoryError(f"{path}: {why}")
     return found
 
 

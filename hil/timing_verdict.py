@@ -32,6 +32,12 @@ at most ``T/2``; late plant ticks and feedback the rig delivered late at
 most 0.1 % of ticks or cycles; firmware overruns at most 0.5 % of cycles,
 and plant ticks without a new command from a robot at most 1 %.
 
+Told beside the checks, not judged: the machine-wide stalls of the run
+(``runtime.timing.machine_stalls``, from the firmware traces), where no
+firmware recorded a tick for over two periods (after the first 0.1 s),
+the longest with the simulated time they followed, to lay beside a run's
+error episodes.
+
 A figure a run did not record (an older run directory, a process that
 died) is ``None`` and its check is not judged (``pass`` None); a side is
 kept only if every check it has was judged and passed.
@@ -158,7 +164,10 @@ def timing_verdict(timing: dict[str, Any], mode: str, period_ns: int) -> dict[st
                    _fraction(missing[k], ticks) if isinstance(k, int) and k < len(missing) else None,
                    LIMITS["missing_commands"], "fraction"),
         ]
+    stalls = timing.get("machine_stalls")
     return {"applicable": True, "reason": None, "limits": LIMITS,
+            # where no firmware ran at all (runtime.timing.machine_stalls): told, not judged
+            "machine_stalls": stalls if isinstance(stalls, dict) else None,
             "rig": {"kept": all(c["pass"] is True for c in rig), "checks": rig},
             "firmware": {"kept": all(c["pass"] is True for c in firmware), "checks": firmware}}
 
@@ -193,4 +202,14 @@ def verdict_lines(verdict: dict[str, Any] | None) -> list[str]:
         else:
             lines.append(f"- {label} **missed**: {len(bad)} of {len(checks)} checks; {meaning}.")
         lines += [f"  - {c['name']}: {_figure(c)} (limit {_limit(c)})" for c in bad]
+    stalls = verdict.get("machine_stalls")
+    if stalls:
+        over = f"no firmware recorded a tick for over {stalls['threshold_us'] / 1000:.0f} ms"
+        if not stalls["count"]:
+            lines.append(f"- Machine-wide stalls ({over}): none.")
+        else:
+            worst = ", ".join(f"{w['gap_us'] / 1000:.1f} ms after t = {w['after_t_s']:.3f} s"
+                              for w in stalls["worst"])
+            lines.append(f"- Machine-wide stalls ({over}): {stalls['count']}, "
+                         f"{stalls['total_us'] / 1000:.0f} ms in all; the longest {worst}.")
     return lines

@@ -14,6 +14,8 @@ microseconds, ready for ``summary.json``.
   interval from the period it should have lasted.
 - :func:`period_jitter`: the signed interval deviations of a recorded
   sequence of wake-up times.
+- :func:`machine_stalls`: the stretches of a real-time run in which no
+  firmware recorded a tick at all, from every firmware's trace stamps.
 
 >>> stats = LatencyStats(capacity=4)
 >>> stats.extend([1_000, 2_000, 3_000, 4_000, 5_000])   # ns; the first falls out of the ring
@@ -29,7 +31,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["DEFAULT_CAPACITY", "CpuSections", "JitterRecorder", "LatencyStats", "TimingError", "cpu_per_tick_us",
-           "period_jitter"]
+           "machine_stalls", "period_jitter"]
 
 DEFAULT_CAPACITY = 1_000_000
 """Samples retained per recorder by default (8 MB of int64 when full)."""
@@ -275,3 +277,45 @@ def cpu_per_tick_us(timing: dict[str, Any]) -> list[tuple[str, float]]:
     rows += [(f"firmware robot {r['robot']}", r.get("cpu_s")) for r in timing.get("robots") or []]
     rows.append(("launcher (Zenoh + MAVLink routers)", (timing.get("launcher") or {}).get("cpu_s")))
     return [(label, cpu * 1e6 / ticks) for label, cpu in rows if cpu is not None]
+
+
+def machine_stalls(wall_ns: Sequence[np.ndarray], t_ns: Sequence[np.ndarray], period_ns: int,
+                   threshold_periods: float = 2.0, worst: int = 5, from_t_s: float = 0.1) -> dict[str, Any]:
+    """Where a real-time run stalled as a whole: gaps in the union of every firmware's tick records.
+
+    ``wall_ns[k]`` and ``t_ns[k]`` are robot k's trace records, the wall
+    clock when recorded and the tick's sample time [ns]. In a run on time
+    some firmware records a tick every fraction of a period (five robots:
+    every 0.4 ms); a gap of more than ``threshold_periods`` periods in which
+    none did means every firmware was held off at once (the machine, or a
+    plant that sent nothing, since a firmware records nothing on stale
+    feedback), not one firmware's own slowness. Gaps that follow a tick
+    before ``from_t_s`` [s, sample time] are left out: at the start every
+    firmware declares its Zenoh subscriptions after its first state, all
+    at once (about 20 ms here), its own work rather than a stall.
+
+    Returns ``{"threshold_us", "count", "longest_us", "total_us", "worst": [{"gap_us", "after_t_s"}]}``
+    (``after_t_s``: the sample time of the last tick recorded before the gap;
+    ``worst`` longest first).
+
+    >>> r = machine_stalls([np.array([0, 1_000_000, 9_000_000])], [np.array([0, 2_000_000, 4_000_000])], 2_000_000,
+    ...                    from_t_s=0.0)
+    >>> r["count"], r["longest_us"], r["worst"][0]["after_t_s"]
+    (1, 8000.0, 0.002)
+    """
+    walls = [np.asarray(w, dtype=np.int64) for w in wall_ns]
+    times = [np.asarray(t, dtype=np.int64) for t in t_ns]
+    threshold = threshold_periods * period_ns
+    if not walls or sum(len(w) for w in walls) < 2:
+        return {"threshold_us": threshold / _NS_PER_US, "count": 0, "longest_us": None, "total_us": 0.0, "worst": []}
+    wall = np.concatenate(walls)
+    sample = np.concatenate(times)
+    order = np.argsort(wall, kind="stable")
+    wall, sample = wall[order], sample[order]
+    gaps = np.diff(wall)
+    stalled = np.flatnonzero((gaps > threshold) & (sample[:-1] >= round(from_t_s * 1e9)))
+    longest = stalled[np.argsort(-gaps[stalled], kind="stable")][:worst]
+    return {"threshold_us": threshold / _NS_PER_US, "count": int(len(stalled)),
+            "longest_us": float(gaps[stalled].max()) / _NS_PER_US if len(stalled) else None,
+            "total_us": float(gaps[stalled].sum()) / _NS_PER_US,
+            "worst": [{"gap_us": float(gaps[i]) / _NS_PER_US, "after_t_s": float(sample[i]) * 1e-9} for i in longest]}

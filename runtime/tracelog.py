@@ -33,7 +33,7 @@ from protocols.firmware_trace import (
 from protocols.neighbour import NeighbourState
 from runtime.clock import wall_clock_ns
 
-__all__ = ["TRACE_DIR", "TraceError", "TraceWriter", "read_trace", "trace_path"]
+__all__ = ["TRACE_DIR", "TraceError", "TraceWriter", "read_trace", "read_traces", "trace_path"]
 
 TRACE_DIR = "trace"
 _NAN = math.nan
@@ -119,3 +119,25 @@ def read_trace(path: Path) -> FirmwareTrace:
     """
     return decode_trace(Path(path).read_bytes())
 
+
+
+def read_traces(run_dir: Path, robots: int) -> tuple[dict[int, FirmwareTrace], dict[Path, str]]:
+    """Every firmware trace of robots ``0..robots-1`` that ``run_dir`` holds, by robot, and the files
+    that are there but could not be used, each with why (unreadable, not a trace, another robot's).
+    A robot without a file is in neither (its firmware never started, or another host ran it)."""
+    found: dict[int, FirmwareTrace] = {}
+    problems: dict[Path, str] = {}
+    for k in range(robots):
+        path = trace_path(run_dir, k)
+        if not path.is_file():
+            continue
+        try:
+            trace = read_trace(path)
+        except (OSError, TraceError) as exc:
+            problems[path] = f"cannot be read: {exc}"
+            continue
+        if trace.robot != k:
+            problems[path] = f"the trace of robot {trace.robot}, not robot {k}"
+            continue
+        found[k] = trace
+    return found, problems

@@ -21,7 +21,7 @@ from runtime.clock import (
     monotonic_ns,
     sleep_until_ns,
 )
-from runtime.timing import JitterRecorder, LatencyStats, TimingError, period_jitter
+from runtime.timing import JitterRecorder, LatencyStats, TimingError, machine_stalls, period_jitter
 
 P = 2_000_000  # 500 Hz [ns]
 
@@ -259,3 +259,26 @@ def test_cpu_sections_charge_each_mark_the_time_since_the_one_before() -> None:
     sections.mark("b")
     assert sections.totals_ns == {"a": 15_000, "b": 7_000}
     assert sections.summary(3) == {"a": 5.0, "b": 2.33} and sections.summary(0) == {"a": 0.0, "b": 0.0}
+
+
+def test_machine_stalls_are_the_gaps_in_which_no_firmware_recorded_a_tick() -> None:
+    period, ms = 2_000_000, 1_000_000
+    # robot 0 is held off alone from 6 ms to 16 ms (robot 1 goes on: not a machine-wide stall), then
+    # both are from 22 ms (robot 0's tick 7) to 32 ms
+    wall0 = np.array([0, 2, 4, 6, 16, 18, 20, 22, 32, 34]) * ms
+    wall1 = np.array([1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 33]) * ms
+    t0, t1 = np.arange(len(wall0)) * period, np.arange(len(wall1)) * period
+    r = machine_stalls([wall0, wall1], [t0, t1], period, from_t_s=0.0)
+    assert r["threshold_us"] == 4000.0 and r["count"] == 1
+    assert r["worst"] == [{"gap_us": 10_000.0, "after_t_s": pytest.approx(0.014)}]
+    assert r["longest_us"] == 10_000.0 and r["total_us"] == 10_000.0
+    # a higher threshold sees none; the longest come first, at most `worst` of them
+    assert machine_stalls([wall0, wall1], [t0, t1], period, threshold_periods=6.0, from_t_s=0.0)["count"] == 0
+    # the start-up is left out: by default the first 0.1 s of sample time (here tick 7 is at 14 ms)
+    assert machine_stalls([wall0, wall1], [t0, t1], period)["count"] == 0
+    assert machine_stalls([wall0, wall1], [t0 + 100 * ms, t1 + 100 * ms], period)["count"] == 1
+    one = np.array([0, 10, 30, 31, 61]) * ms
+    r = machine_stalls([one], [np.arange(5) * period], period, worst=2, from_t_s=0.0)
+    assert r["count"] == 3 and [w["gap_us"] for w in r["worst"]] == [30_000.0, 20_000.0]
+    empty = machine_stalls([], [], period)
+    assert empty["count"] == 0 and empty["longest_us"] is None and empty["worst"] == []

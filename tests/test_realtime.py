@@ -26,6 +26,7 @@ from plant.process import TICK_SECTIONS
 from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, probe, rt_plan, zenoh_threads
 from runtime.rigargs import RigArgs, parse_rig_args
 from runtime.scenario import load_scenario
+from runtime.tracelog import read_trace, trace_path
 from tools.bench_realtime import figures, start_hogs, stop_hogs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -191,6 +192,14 @@ def test_fifo_policy_runs_every_rig_process_as_planned(policy: str, tmp_path) ->
     total_s = sum(p["cpu_s"] for p in [timing["medium"], plant, timing["launcher"], *timing["robots"]])
     assert load["figure"] == pytest.approx(total_s / (plant["ticks"] * 2e-3 * timing["launcher"]["cpus"]))
     assert 0.0 < load["figure"] < 1.5
+    # the machine-wide stalls, from every firmware's trace: the gaps in which none recorded a tick
+    traces = [read_trace(trace_path(tmp_path, k)) for k in range(5)]
+    stamps = sorted((w, t) for tr in traces for w, t in zip(tr.wall_ns.tolist(), tr.t_ns.tolist(), strict=True))
+    gaps = [(b[0] - a[0], a[1]) for a, b in zip(stamps[:-1], stamps[1:], strict=True)]
+    stalls = timing["machine_stalls"]  # after the start-up's first 0.1 s
+    assert stalls["threshold_us"] == 4000.0
+    assert stalls["count"] == sum(gap > 4_000_000 and after >= 100_000_000 for gap, after in gaps)
+    assert len(stamps) >= 5 * 100  # every robot's trace read
 
 
 @pytest.mark.slow

@@ -107,6 +107,24 @@ def test_a_saturated_machine_is_the_rigs_miss() -> None:
     assert timing_verdict(_with_cpu(_timing(), 3_300.0, cpus=2), "realtime", 5_000_000)["rig"]["kept"]
 
 
+def test_machine_wide_stalls_are_told_beside_the_checks_not_judged() -> None:
+    timing = _timing()
+    timing["machine_stalls"] = {"threshold_us": 4000.0, "count": 2, "longest_us": 16_700.0, "total_us": 29_600.0,
+                                "worst": [{"gap_us": 16_700.0, "after_t_s": 36.408},
+                                          {"gap_us": 12_900.0, "after_t_s": 36.312}]}
+    v = timing_verdict(timing, "realtime", PERIOD_NS)
+    assert v["rig"]["kept"] and v["firmware"]["kept"] and v["machine_stalls"] == timing["machine_stalls"]
+    text = "\n".join(verdict_lines(v))
+    assert ("- Machine-wide stalls (no firmware recorded a tick for over 4 ms): 2, 30 ms in all; the longest "
+            "16.7 ms after t = 36.408 s, 12.9 ms after t = 36.312 s.") in text
+    timing["machine_stalls"] = {**timing["machine_stalls"], "count": 0, "longest_us": None, "total_us": 0.0,
+                                "worst": []}
+    assert "- Machine-wide stalls (no firmware recorded a tick for over 4 ms): none." in \
+        "\n".join(verdict_lines(timing_verdict(timing, "realtime", PERIOD_NS)))
+    assert timing_verdict(_timing(), "realtime", PERIOD_NS)["machine_stalls"] is None  # not recorded: not told
+    assert "Machine-wide" not in "\n".join(verdict_lines(timing_verdict(_timing(), "realtime", PERIOD_NS)))
+
+
 def test_a_run_that_recorded_no_cpu_count_has_no_machine_load_check() -> None:
     timing = _with_cpu(_timing(), 3_900.0, cpus=2)
     del timing["launcher"]["cpus"]  # a run directory from before 2026-12-22
