@@ -211,9 +211,7 @@ def raise_threads(tids: list[int], priority: int) -> list[int]:
             continue
         except PermissionError as exc:
             lower_threads(changed)
-            raise RtPermissionError(exc.errno, f"SCHED_FIFO at priority {priority} refused (EPERM): needs "
-                                               f"CAP_SYS_NICE or RLIMIT_RTPRIO >= {priority} "
-                                               f"(ulimit -r; now {_rtprio_limit()})") from None
+            raise _fifo_refused(priority, exc.errno) from None
         changed.append(tid)
     return changed
 
@@ -263,6 +261,13 @@ def _rtprio_limit() -> str:
     return "unlimited" if soft == resource.RLIM_INFINITY else str(soft)
 
 
+def _fifo_refused(priority: int, code: int | None) -> RtPermissionError:
+    """The one line for a refused SCHED_FIFO: what was refused and what would permit it."""
+    return RtPermissionError(code or errno.EPERM,
+                             f"SCHED_FIFO at priority {priority} refused (EPERM): needs CAP_SYS_NICE or "
+                             f"RLIMIT_RTPRIO >= {priority} (ulimit -r; now {_rtprio_limit()})")
+
+
 def apply_rt_settings(settings: RtSettings | None) -> None:
     """Apply ``settings`` to the calling process (its main thread, and every thread it starts later).
 
@@ -295,9 +300,7 @@ def apply_rt_settings(settings: RtSettings | None) -> None:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.priority))
     except PermissionError as exc:
-        raise RtPermissionError(exc.errno, f"SCHED_FIFO at priority {settings.priority} refused (EPERM): needs "
-                                           f"CAP_SYS_NICE or RLIMIT_RTPRIO >= {settings.priority} "
-                                           f"(ulimit -r; now {_rtprio_limit()})") from None
+        raise _fifo_refused(settings.priority, exc.errno) from None
 
 
 def probe(settings: RtSettings, timeout_s: float = 30.0) -> str | None:
