@@ -145,6 +145,8 @@ def barrier(gcs, fleet: list[FakeVehicle], marker: float) -> None:
 def test_gcs_sees_every_vehicle_and_the_router_learns_their_addresses(gcs, router, vehicles) -> None:
     connect(gcs, vehicles)
     assert router.known_systems() == {v.system_id: ("127.0.0.1", v.port.local_port) for v in vehicles}
+    # the router counts a frame sent once sendto returns, which may be after the GCS already has it
+    wait_until(lambda: router.stats().frames_to_ground >= 3, "the router's count of the third frame sent")
     stats = router.stats()
     assert stats.frames_from_vehicles == stats.frames_to_ground == 3 and stats.garbage_chunks == 0
 
