@@ -162,7 +162,7 @@ def test_fifo_policy_runs_every_rig_process_as_planned(policy: str, tmp_path) ->
         if settings.cpus is not None:
             assert seen[name]["cpus"] == sorted(settings.cpus)
         assert seen[name]["locked_kb"] > 50_000  # mlockall took: every mapping (a Python process maps 100s of MB)
-    # the launcher's Zenoh router threads: above the firmware with fifo, the default with fifo-rig
+    # the launcher's Zenoh router threads: the firmware's priority with fifo, the default with fifo-rig
     router = outcome.scheduling["zenoh_router_threads"]
     assert router["threads"] >= 2  # zenoh's runtime workers, found by name
     if policy == "fifo":
