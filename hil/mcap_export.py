@@ -780,7 +780,8 @@ def _read_traces(run: Path, robots: int) -> dict[int, FirmwareTrace]:
     """Every firmware trace the run directory holds (``trace/robotK.trace``), by robot; one that is
     there but cannot be used is the run directory's error."""
     found, problems = read_traces(run, robots)
-    for path, why in problems.items():
+    if problems:
+        path, why = next(iter(problems.items()))
         raise RunDirectoryError(f"{path}: {why}")
     return found
 

@@ -120,7 +120,6 @@ def read_trace(path: Path) -> FirmwareTrace:
     return decode_trace(Path(path).read_bytes())
 
 
-
 def read_traces(run_dir: Path, robots: int) -> tuple[dict[int, FirmwareTrace], dict[Path, str]]:
     """Every firmware trace of robots ``0..robots-1`` that ``run_dir`` holds, by robot, and the files
     that are there but could not be used, each with why (unreadable, not a trace, another robot's).
