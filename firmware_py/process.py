@@ -239,7 +239,8 @@ class FirmwareProcess:
 
     # ----- ports -----
     def _record(self, tick: int, out: FirmwareOutput, neighbours: dict[int, NeighbourState]) -> None:
-        """The tick into the trace, after its voltage frame went out."""
+        """Lockstep: the tick into the trace, after its voltage frame went out (real time charges the
+        trace's CPU to its cycle section "trace" and takes the same figure from it)."""
         start = thread_cpu_ns()  # CPU time: the wall time right after a CAN send is mostly preemption
         self.trace.tick(self.core, tick, tick * self.config.period_ns, out, neighbours)
         self.trace_cpu.add(thread_cpu_ns() - start)
@@ -462,8 +463,8 @@ class FirmwareProcess:
             cpu.mark("law")
             self._send(out.right_v, out.left_v)
             cpu.mark("can_out")
-            self._record(tick, out, neighbours)
-            cpu.mark("trace")
+            self.trace.tick(self.core, tick, tick * period, out, neighbours)
+            self.trace_cpu.add(cpu.mark("trace"))  # the section is the trace's CPU: one clock read for both
             if tick // every != last_tick // every or last_tick < 0:
                 self._publish_state(tick, self.core.published_state())
             cpu.mark("neighbours_out")

@@ -254,10 +254,13 @@ class CpuSections:
         """Charge nothing for the time since the last mark (a wait that is not a section's)."""
         self._last = self._clock()
 
-    def mark(self, name: str) -> None:
+    def mark(self, name: str) -> int:
+        """Charge the CPU time since the previous mark to ``name``; returns it [ns]."""
         now = self._clock()
-        self.totals_ns[name] += now - self._last
+        spent = now - self._last
+        self.totals_ns[name] += spent
         self._last = now
+        return spent
 
     def summary(self, cycles: int) -> dict[str, float]:
         """``{section: mean CPU per cycle [us]}`` over ``cycles`` (none: zeros)."""
