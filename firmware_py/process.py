@@ -47,8 +47,10 @@ from protocols.can_codec import Sync
 from protocols.neighbour import NeighbourState
 from runtime.canbus import Frame, FrameReader, open_bus, quiet_socketcand_client_logs, send_frames
 from runtime.clock import (
+    TICK_MODULUS,
     PeriodicLoop,
     PhaseRule,
+    SampleAnchor,
     mavlink_signing_epoch_10us,
     monotonic_ns,
     monotonic_of_stamp,
@@ -131,6 +133,7 @@ class FirmwareProcess:
         self.feedback_wait = LatencyStats()  # real time: a cycle waiting for its sample (runtime.clock.PhaseRule)
         self._feedback_rx_ns = 0
         self._sync_stamp_s: float | None = None  # the bus's receive time stamp of the last SYNC taken [s, wall]
+        self._sync_tick: int | None = None  # real time: the tick of that SYNC, until the anchor took it
         self.ready_token: object | None = None  # the start-up barrier's liveliness token, held while running
         self.loop_cpu_s = 0.0  # CPU time of this process (all threads) over the control loop
         self.trace = TraceWriter(trace_path(args.run_dir, self.robot), self.robot, self.config.period_ns)
@@ -320,9 +323,13 @@ class FirmwareProcess:
                     self._feedback_rx_ns = monotonic_ns()
 
     def _accept(self, frames: list[Frame]) -> None:
-        """Real time: take ``frames`` in order; the latest complete tick is then the newest one."""
-        for arb, data, _ in frames:
-            if self.frames.is_feedback(self.frames.accept(arb, data)):
+        """Real time: take ``frames`` in order; the latest complete tick is then the newest one. A
+        SYNC's receive stamp is kept (``_sync_stamp_s``, its tick ``_sync_tick``) for the anchor."""
+        for arb, data, stamp in frames:
+            decoded = self.frames.accept(arb, data)
+            if isinstance(decoded, Sync):
+                self._sync_tick, self._sync_stamp_s = decoded.tick, stamp
+            elif self.frames.is_feedback(decoded):
                 self._feedback_rx_ns = monotonic_ns()
 
     def _drain_frames(self) -> None:
@@ -350,6 +357,18 @@ class FirmwareProcess:
             now = monotonic_ns()
         if start < until:
             self.rig_late_feedback += 1
+
+    def _follow_anchor(self, anchor: SampleAnchor, cycle: int) -> int:
+        """Real time: the SYNC taken last (if not yet) into ``anchor``, at its receive stamp on the
+        monotonic clock; returns how far the anchor moved [ns] (0 without a new SYNC or stamp)."""
+        tick, stamp = self._sync_tick, self._sync_stamp_s
+        self._sync_tick = None
+        if tick is None or not stamp:
+            return 0
+        lag = (cycle - tick) % TICK_MODULUS  # SYNC carries the tick modulo 2^32: its full index near the cycle's
+        index = cycle - (lag - TICK_MODULUS if lag >= TICK_MODULUS // 2 else lag)
+        before = anchor.anchor_ns
+        return anchor.observe(index, monotonic_of_stamp(round(stamp * 1e9), wall_clock_ns(), monotonic_ns())) - before
 
     def _send(self, right_v: float, left_v: float) -> None:
         extended = self.codec.is_extended
@@ -419,11 +438,13 @@ class FirmwareProcess:
                 break
         # The phase rule (runtime.clock.PhaseRule): cycle k a quarter period (and this robot's share of
         # another) after sample k is due, waiting for it if it is late, up to its feedback deadline.
-        # sample 0 arrived: when its SYNC reached the bus (its receive stamp), not when we read it
+        # sample 0 arrived: when its SYNC reached the bus (its receive stamp), not when we read it;
+        # then the floor of the later samples' deliveries (runtime.clock.SampleAnchor)
         stamp = self._sync_stamp_s
-        anchor_ns = monotonic_of_stamp(None if not stamp else round(stamp * 1e9), wall_clock_ns(), monotonic_ns())
+        anchor = SampleAnchor(period, monotonic_of_stamp(None if not stamp else round(stamp * 1e9),
+                                                         wall_clock_ns(), monotonic_ns()))
         rule = PhaseRule.for_robot(period, self.robot, self.scenario.robot_count)
-        loop = PeriodicLoop(period, start_ns=rule.deadline_ns(anchor_ns, 0))
+        loop = PeriodicLoop(period, start_ns=rule.deadline_ns(anchor.anchor_ns, 0))
         last_tick = -1
         last_sample = None  # plant tick of the feedback used last (its SYNC follows it)
         cpu = self.cycle_cpu
@@ -435,7 +456,8 @@ class FirmwareProcess:
             self.cycles += 1
             self.wake_lateness.add(wake_ns - deadline_ns)
             self._drain_frames()
-            self._await_sample(rule, anchor_ns, tick)
+            self._await_sample(rule, anchor.anchor_ns, tick)
+            loop.shift(self._follow_anchor(anchor, tick))  # the grid stays on the delivery's floor
             cpu.mark("can_in")
             synced = self.frames.synced_sample  # the latest complete tick: both wheels, then its SYNC
             if synced is None:

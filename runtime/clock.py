@@ -54,6 +54,7 @@ Exceptions: :class:`ClockError` (also a ``ValueError``).
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from typing import Any, NamedTuple
 
@@ -66,6 +67,7 @@ __all__ = [
     "PeriodicLoop",
     "PeriodicSchedule",
     "PhaseRule",
+    "SampleAnchor",
     "monotonic_ns",
     "monotonic_of_stamp",
     "monotonic_of_wall_ns",
@@ -223,6 +225,17 @@ class PeriodicSchedule:
         self.next_index, self.next_deadline_ns = index, deadline
         return CycleDecision(deadline, missed)
 
+    def shift(self, delta_ns: int) -> None:
+        """Move the whole grid by ``delta_ns`` [ns] (a re-phased loop: see :class:`SampleAnchor`);
+        the cycle indices stay.
+
+        >>> s = PeriodicSchedule(period_ns=1_000, start_ns=0)
+        >>> s.shift(-200); s.after_cycle(now_ns=300)
+        CycleDecision(next_deadline_ns=800, missed_cycles=0)
+        """
+        self.start_ns += delta_ns
+        self.next_deadline_ns += delta_ns
+
 
 class PeriodicLoop:
     """Iterate over the cycles of a fixed-rate loop on absolute deadlines.
@@ -320,6 +333,14 @@ class PeriodicLoop:
             ran += 1
             schedule.after_cycle(clock())
 
+    def shift(self, delta_ns: int) -> None:
+        """Move the deadlines of this and every later cycle by ``delta_ns`` [ns] (see
+        :meth:`PeriodicSchedule.shift`); before iteration, the start."""
+        if self.schedule is None:
+            self._start_ns = (self._clock() if self._start_ns is None else self._start_ns) + delta_ns
+        else:
+            self.schedule.shift(delta_ns)
+
     def summary(self) -> dict[str, Any]:
         """Timing figures for ``summary.json``: period, cycles, overruns, skipped, lateness, jitter [us]."""
         return {
@@ -363,12 +384,12 @@ class PhaseRule:
 
     The drivers sample at the plant's ticks ``P_k = P_0 + k * T`` and send
     sample ``k`` (both wheels' feedback, then SYNC(k)). A firmware anchors
-    its grid on the arrival of sample 0 (``anchor_ns``, which is ``P_0``
-    plus that sample's delivery) and, as a real controller is placed after
-    its sensors' sampling, runs cycle ``k`` on the sample ``k`` that the
-    drivers took at the start of the same period (the anchor is when sample
-    0's SYNC arrived on the bus, its receive time stamp, not when the
-    firmware got round to reading it: see :func:`monotonic_of_stamp`):
+    its grid where sample 0 arrived (``anchor_ns``, which is ``P_0`` plus
+    the delivery: the floor of the recent deliveries, :class:`SampleAnchor`,
+    from the SYNCs' receive time stamps, not from when the firmware got
+    round to reading them: see :func:`monotonic_of_stamp`) and, as a real
+    controller is placed after its sensors' sampling, runs cycle ``k`` on
+    the sample ``k`` that the drivers took at the start of the same period:
 
     - its deadline is ``anchor + k * T + offset`` (``offset`` T/4 by
       default: by then the sample has usually arrived, so the cycle needs
@@ -457,6 +478,54 @@ class PhaseRule:
         cycle ``cycle`` needs (sample ``cycle``): 0 when it is that sample or a newer one."""
         lag = (cycle - sample_tick) % TICK_MODULUS
         return 0 if lag >= TICK_MODULUS // 2 else lag
+
+
+class SampleAnchor:
+    """Where the drivers' sample 0 arrived, as the tightest recent delivery says (pure: no clock).
+
+    A firmware places its cycles on ``anchor + k * T`` (:class:`PhaseRule`).
+    Sample 0's own arrival is a poor anchor: the first tick of a run is the
+    slowest (cold caches, first sends), and measured here it came 0.15-0.7 ms
+    later than the steady deliveries (more for the robots the plant serves
+    last), which put every later cycle as late against its sample, so that
+    a cycle woken a little late already found the next sample and the one
+    after it had none (a stale cycle, no command). The anchor is therefore
+    the least of ``arrival_k - k * T`` over the last ``window`` samples: as
+    a clock filter takes the least-delayed exchange, it tracks the
+    delivery's floor, not one sample's queueing, and a drift of the
+    drivers' clock against the firmware's (real drivers) within a window.
+
+    ``observe`` takes each sample's arrival (full index, not modulo 2^32);
+    indices must not decrease.
+
+    >>> a = SampleAnchor(period_ns=1_000, anchor_ns=700, window=3)
+    >>> [a.observe(k, t) for k, t in ((1, 1_300), (2, 2_400), (3, 3_500), (4, 4_350), (5, 5_600))]
+    [300, 300, 300, 350, 350]
+    >>> a.observe(8, 8_500)   # the 350 of sample 4 is out of the window of samples 6..8
+    500
+    """
+
+    __slots__ = ("period_ns", "window", "anchor_ns", "_floor")
+
+    def __init__(self, period_ns: int, anchor_ns: int, window: int = 500) -> None:
+        if window < 1:
+            raise ClockError(f"window must be at least 1 sample, got {window}")
+        self.period_ns = period_ns
+        self.window = window
+        self.anchor_ns = anchor_ns
+        self._floor: deque[tuple[int, int]] = deque([(0, anchor_ns)])  # (index, candidate), rising candidates
+
+    def observe(self, index: int, arrival_ns: int) -> int:
+        """Sample ``index`` arrived at ``arrival_ns`` [ns]; returns the anchor [ns] now."""
+        candidate = arrival_ns - index * self.period_ns
+        floor = self._floor
+        while floor and floor[-1][1] >= candidate:
+            floor.pop()
+        floor.append((index, candidate))
+        while floor[0][0] <= index - self.window:
+            floor.popleft()
+        self.anchor_ns = floor[0][1]
+        return self.anchor_ns
 
 
 MAVLINK_SIGNING_EPOCH_S = 1_420_070_400  # 2015-01-01T00:00:00Z, the epoch of MAVLink 2 signing timestamps

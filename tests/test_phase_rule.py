@@ -164,3 +164,68 @@ def test_the_anchor_is_when_sample_0_reached_the_bus_not_when_it_was_read() -> N
     assert monotonic_of_stamp(wall - 3_000_000, wall, mono) == mono - 3_000_000  # read 3 ms after it arrived
     for bad in (None, 0, wall + 1, wall - 2_000_000_000):  # none, in the future, two seconds old
         assert monotonic_of_stamp(bad, wall, mono) == mono
+
+
+@given(st.lists(st.integers(0, T // 2), min_size=1, max_size=60), st.integers(1, 20))
+def test_the_anchor_is_the_least_delivery_over_the_last_window_of_samples(delays: list[int], window: int) -> None:
+    from runtime.clock import SampleAnchor
+
+    anchor = SampleAnchor(T, anchor_ns=delays[0], window=window)
+    for k, d in enumerate(delays[1:], start=1):
+        got = anchor.observe(k, k * T + d)
+        assert got == min(delays[max(0, k - window + 1):k + 1])  # the brute force: samples k-window+1..k
+
+
+def test_a_slow_first_sample_no_longer_sets_every_later_cycle_late() -> None:
+    """Measured on the rig: sample 0 reached robot 4 0.7 ms later than its steady deliveries. Anchored on
+    it, robot 4's cycles ran 0.7 ms later against their samples, and one woken 0.6 ms late already found
+    the next sample (the cycle after it: stale, no command). Following the floor, the grid comes back."""
+    from runtime.clock import SampleAnchor
+
+    rule = PhaseRule.for_robot(T, 4, 5)
+    arrivals = [1_150_000] + [k * T + 450_000 for k in range(1, 50)]
+    fixed, anchor = arrivals[0], SampleAnchor(T, arrivals[0])
+    for k, a in enumerate(arrivals[1:], start=1):
+        anchor.observe(k, a)
+    k, late = 40, 600_000
+    woke = {name: rule.deadline_ns(a, k) + late for name, a in (("sample 0", fixed), ("floor", anchor.anchor_ns))}
+    assert woke["sample 0"] >= arrivals[k + 1] and woke["floor"] < arrivals[k + 1]
+    assert anchor.anchor_ns == 450_000
+
+
+def test_the_firmware_moves_its_grid_onto_the_sync_stamps_floor() -> None:
+    """``FirmwareProcess._follow_anchor``: each SYNC's receive stamp (wall clock, as python-can gives it)
+    moves the anchor onto the monotonic clock; a SYNC is taken once, a tick past 2^32 keeps its index."""
+    from runtime.clock import SampleAnchor, wall_clock_ns
+
+    fw = _firmware([], have=None)
+    now_mono, now_wall = monotonic_ns(), wall_clock_ns()
+    anchor = SampleAnchor(T, anchor_ns=now_mono - 9 * T + 300_000)  # sample 0 arrived late
+
+    def sync_at(tick: int, ago_ns: int) -> None:  # SYNC(tick) on the bus ago_ns before now
+        FirmwareProcess._accept(fw, [(*CODEC.encode(Sync(tick, 0)), (now_wall - ago_ns) * 1e-9)])  # type: ignore[arg-type]
+
+    sync_at(9, 0)  # sample 9 arrived now, 0.3 ms earlier against its tick than sample 0 did
+    moved = FirmwareProcess._follow_anchor(fw, anchor, 9)  # type: ignore[arg-type]
+    assert abs(moved + 300_000) < 50_000 and abs(anchor.anchor_ns - (now_mono - 9 * T)) < 50_000
+    assert FirmwareProcess._follow_anchor(fw, anchor, 10) == 0  # type: ignore[arg-type]  # no new SYNC since
+    wrapped = SampleAnchor(T, anchor_ns=anchor.anchor_ns)
+    sync_at(3, 0)  # cycle 2^32 + 3: the SYNC says 3
+    FirmwareProcess._follow_anchor(fw, wrapped, (1 << 32) + 3)  # type: ignore[arg-type]
+    assert abs(wrapped.anchor_ns - (now_mono - ((1 << 32) + 3) * T)) < 50_000
+
+
+def test_a_shifted_loop_keeps_its_cycle_numbers_on_the_moved_grid() -> None:
+    from runtime.clock import PeriodicLoop
+
+    now = [0]
+    loop = PeriodicLoop(1_000, clock=lambda: now[0], sleeper=lambda d: now.__setitem__(0, max(now[0], d)),
+                        start_ns=5_000, max_cycles=4)
+    loop.shift(-500)  # before iteration: the start moves
+    seen = []
+    for index, deadline, _wake in loop:
+        seen.append((index, deadline))
+        if index == 1:
+            loop.shift(-200)  # this cycle's anchor moved: the next deadlines follow
+    assert seen == [(0, 4_500), (1, 5_500), (2, 6_300), (3, 7_300)]
+    assert loop.overruns == 0
