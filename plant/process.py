@@ -57,9 +57,9 @@ from runtime.zenoh_setup import open_client
 
 PROGRESS_PERIOD_S = 0.25  # wall time between progress lines
 # A real-time tick's CPU, by section (timing/plant.json "cpu_per_tick_us"): sleeping, waking and the
-# progress line; the commands read off every bus; sensing and every bus's feedback frames and SYNC
-# out; the drivers' outputs applied, the truth row and the integration step.
-TICK_SECTIONS = ("wake", "commands_in", "feedback_out", "physics")
+# progress line; sensing, then robot by robot the commands read off its bus and its feedback frames
+# and SYNC out; the drivers' outputs applied, the truth row and the integration step.
+TICK_SECTIONS = ("wake", "drivers", "physics")
 MAX_TICK_STAMPS = 10_000  # --fleet-start: at most this many ticks' wall times in timing/plant_ticks.json
 
 
@@ -127,8 +127,16 @@ class PlantRig:
         self.tick_wall_ns: list[int] = []  # --fleet-start: the wall time each stamped tick started at [ns]
         self.stamp_stride = tick_stamp_stride(scenario.ticks)
 
-    def send_feedback(self, tick: int) -> None:
-        """Every robot's driver frames of this tick (feedback, status), then SYNC(tick)."""
+    def send_feedback(self, tick: int, latch_commands: bool = False) -> None:
+        """Every robot's driver frames of this tick (feedback, status), then SYNC(tick).
+
+        ``latch_commands`` (real time): robot by robot, the commands that arrived since the last tick
+        are taken just before that robot's frames go out (:meth:`drain_commands`). The plant serves
+        the robots one after the other, so its emulated sampling instant of robot k is when it gets
+        to robot k; latching at the same instant gives every robot a full period from its sample to
+        the latch of its command, wherever it sits in the plant's order (latching every robot's first
+        took robot 4 of the default fleet's 0.4-0.5 ms of the others' sends out of its period).
+        """
         now_ns = tick * self.period_ns
         t0 = monotonic_ns()
         sample = self.plant.sense()
@@ -140,7 +148,12 @@ class PlantRig:
         sync_id, sync_data = self.codec.encode(Sync(wrap_uint32(tick), wrap_uint32(now_ns // 1000)))
         sync = (sync_id, sync_data, extended(sync_id))
         faults = self.can_faults
+        latching_ns = 0  # not the send's: can_send_us is the frames' way out
         for i, (k, bus) in enumerate(zip(self.robots, self.buses, strict=True)):
+            if latch_commands:
+                t_latch = monotonic_ns()
+                self.drain_commands(tick, i)
+                latching_ns += monotonic_ns() - t_latch
             driver = self.drivers[i]
             if self.driver_faults:
                 driver.set_over_current(self.driver_faults.over_current(k, tick))
@@ -151,7 +164,7 @@ class PlantRig:
             batch.append(sync)
             send_frames(bus, batch)
             self.sent_ns[i] = monotonic_ns()
-        self.can_send.add(monotonic_ns() - t1)
+        self.can_send.add(monotonic_ns() - t1 - latching_ns)
 
     def await_commands(self, tick: int, timeout_s: float) -> None:
         """Lockstep: every live robot's command of this tick; a silent one is marked dead."""
@@ -197,16 +210,15 @@ class PlantRig:
                     break
                 time.sleep(0.01)
 
-    def drain_commands(self, tick: int) -> None:
-        """Real time: take whatever commands arrived since the last tick."""
-        now_ns = tick * self.period_ns
-        for i, (k, reader) in enumerate(zip(self.robots, self.readers, strict=True)):
-            commands = [(arb, data) for arb, data, _ in reader.drain() if arb in self.cmd_ids]
-            if self.can_faults is not None:
-                commands = self.can_faults[k].to_driver(tick, commands)
-            valid = [self.drivers[i].receive(*frame, now_ns) for frame in commands]
-            if not any(valid):
-                self.missing[i] += 1
+    def drain_commands(self, tick: int, i: int) -> None:
+        """Real time: take whatever commands arrived from robot ``self.robots[i]`` since the last tick."""
+        k = self.robots[i]
+        commands = [(arb, data) for arb, data, _ in self.readers[i].drain() if arb in self.cmd_ids]
+        if self.can_faults is not None:
+            commands = self.can_faults[k].to_driver(tick, commands)
+        valid = [self.drivers[i].receive(*frame, tick * self.period_ns) for frame in commands]
+        if not any(valid):
+            self.missing[i] += 1
 
     def integrate(self, tick: int) -> None:
         """Apply the drivers' outputs, record the truth row of ``tick``, step to ``tick + 1``."""
@@ -296,13 +308,11 @@ def run(args: RigArgs, command_timeout_s: float) -> int:
                 rig.await_commands(tick, command_timeout_s)
                 rig.integrate(tick)
             else:
-                # At this tick's deadline: the commands that arrived during the last
-                # period act from now on; then this tick's feedback goes out.
+                # At this tick's deadline, robot by robot: the commands that arrived during the
+                # last period act from now on, and this tick's feedback goes out.
                 cpu.mark("wake")
-                rig.drain_commands(tick)
-                cpu.mark("commands_in")
-                rig.send_feedback(tick)
-                cpu.mark("feedback_out")
+                rig.send_feedback(tick, latch_commands=True)
+                cpu.mark("drivers")
                 rig.integrate(tick)
                 cpu.mark("physics")
             wall = time.monotonic()

@@ -116,8 +116,8 @@ def run(rig: PlantRig, robots: list[int], out: Path) -> None:
         for tick in _realtime_ticks(rig, ticks, monotonic_ns()):
             if StopRequest.requested:
                 break
-            rig.drain_commands(tick)  # the commands of the last period act from this tick's deadline
-            rig.send_feedback(tick)
+            # robot by robot: the commands of the last period act from this tick, its feedback goes out
+            rig.send_feedback(tick, latch_commands=True)
             rig.integrate(tick)
             if time.monotonic() > report:
                 report += REPORT_EVERY_S

@@ -228,3 +228,48 @@ def test_a_plant_of_some_robots_gives_their_columns_of_the_whole_plant_bit_for_b
     columns, truth = read_truth_csv(tmp_path / f"some{'-'.join(map(str, s))}" / "truth.csv", robots=s)
     assert columns == [truth_columns(n)[c] for c in some.columns] and columns[1] == f"x{s[0]}"
     assert np.array_equal(truth, some.truth)
+
+
+def test_the_real_time_plant_latches_each_robots_commands_when_it_serves_that_robot(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Robot by robot, the commands are taken just before that robot's frames go out: a command that
+    arrives while the plant is still sending an earlier robot's feedback acts from this tick, so each
+    robot has a whole period from its sample to its command's latch, wherever it is in the plant's order."""
+    import can
+
+    import plant.process
+    from firmware_py.can_frames import FirmwareFrames
+    from plant.process import PlantRig
+    from protocols.can_codec import RobotCanCodec
+    from runtime.rigargs import RigArgs
+
+    scenario = load_scenario().with_overrides(duration_s=0.2, seed=3)
+    (tmp_path / "scenario.toml").write_text(scenario.to_toml())
+    args = RigArgs(tmp_path / "scenario.toml", tmp_path, "realtime", 1, "socketcand", 1, "vcan")
+    n = scenario.robot_count
+    plant_buses = [can.Bus(interface="virtual", channel=f"latch-{k}") for k in range(n)]
+    firmware_buses = [can.Bus(interface="virtual", channel=f"latch-{k}") for k in range(n)]
+    codec = RobotCanCodec.load_file()
+    frames = [FirmwareFrames(codec) for _ in range(n)]  # each robot's own (its command counter)
+    sent = plant.process.send_frames
+
+    def send_then_next_robot_commands(bus: can.BusABC, batch: list[tuple[int, bytes, bool]]) -> None:
+        sent(bus, batch)
+        k = plant_buses.index(bus)
+        if k + 1 < n:  # robot k+1's command arrives while robot k is being served
+            for arb, data in frames[k + 1].command_frames(1.0 + k, -1.0 - k):
+                firmware_buses[k + 1].send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+
+    monkeypatch.setattr(plant.process, "send_frames", send_then_next_robot_commands)
+    rig = PlantRig(args, buses=plant_buses)
+    try:
+        rig.send_feedback(0, latch_commands=True)
+        assert rig.missing == [1] + [0] * (n - 1)  # robot 0 was served first: nothing had come yet
+        outputs = [driver.output(0) for driver in rig.drivers]
+        assert [round(v[0], 3) for v in outputs[1:]] == [1.0 + k for k in range(n - 1)]
+        rig.send_feedback(1, latch_commands=True)  # robot 0's command of tick 0 was never sent
+        assert rig.missing == [2] + [0] * (n - 1)
+    finally:
+        rig.close()
+        for bus in firmware_buses:
+            bus.shutdown()
