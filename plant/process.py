@@ -43,7 +43,14 @@ from plant.simulator import truth_columns
 from protocols.can_codec import Sync, wrap_uint32
 from protocols.neighbour import ready_key_all
 from runtime.canbus import FrameReader, open_bus, quiet_socketcand_client_logs, send_frames
-from runtime.clock import monotonic_ns, monotonic_of_wall_ns, sleep_until_ns, thread_cpu_ns, wall_clock_ns
+from runtime.clock import (
+    monotonic_ns,
+    monotonic_of_stamp,
+    monotonic_of_wall_ns,
+    sleep_until_ns,
+    thread_cpu_ns,
+    wall_clock_ns,
+)
 from runtime.driver_profiles import driver_profile
 from runtime.faults import CanFaults, CrashSchedule, DriverFaultSchedule
 from runtime.fleet import build_plant
@@ -211,14 +218,22 @@ class PlantRig:
                 time.sleep(0.01)
 
     def drain_commands(self, tick: int, i: int) -> None:
-        """Real time: take whatever commands arrived from robot ``self.robots[i]`` since the last tick."""
+        """Real time: take whatever commands arrived from robot ``self.robots[i]`` since the last tick.
+
+        The newest one's round trip goes to ``sync_to_command_us``: from this robot's last sample sent
+        to the command's arrival on the bus (its receive stamp), the part of its period that the
+        medium both ways and the firmware's cycle took, as the drivers see it."""
         k = self.robots[i]
-        commands = [(arb, data) for arb, data, _ in self.readers[i].drain() if arb in self.cmd_ids]
+        received = [(arb, data, stamp) for arb, data, stamp in self.readers[i].drain() if arb in self.cmd_ids]
+        commands = [(arb, data) for arb, data, _ in received]
         if self.can_faults is not None:
             commands = self.can_faults[k].to_driver(tick, commands)
         valid = [self.drivers[i].receive(*frame, tick * self.period_ns) for frame in commands]
         if not any(valid):
             self.missing[i] += 1
+        elif self.sent_ns[i] and received[-1][2]:
+            arrived = monotonic_of_stamp(round(received[-1][2] * 1e9), wall_clock_ns(), monotonic_ns())
+            self.latency[i].add(arrived - self.sent_ns[i])
 
     def integrate(self, tick: int) -> None:
         """Apply the drivers' outputs, record the truth row of ``tick``, step to ``tick + 1``."""

@@ -269,6 +269,9 @@ def test_the_real_time_plant_latches_each_robots_commands_when_it_serves_that_ro
         assert [round(v[0], 3) for v in outputs[1:]] == [1.0 + k for k in range(n - 1)]
         rig.send_feedback(1, latch_commands=True)  # robot 0's command of tick 0 was never sent
         assert rig.missing == [2] + [0] * (n - 1)
+        # the round trip, from a robot's sample of tick 0 out to its next command's arrival (its stamp)
+        assert [s.count for s in rig.latency] == [0] + [1] * (n - 1)
+        assert all(0 < s.summary()["max_us"] < 1e5 for s in rig.latency[1:])
     finally:
         rig.close()
         for bus in firmware_buses:

@@ -12,10 +12,16 @@ and without or with a CPU hog: one busy process per CPU (plain
 run (each ends by itself ``duration + 60 s`` later at most, and is killed
 by its pid when the run is over). Prints, per run, the figures of issue 13
 with their targets, the timing verdict of each side
-(``hil.timing_verdict``) and the load average before it started.
+(``hil.timing_verdict``), and the machine's state when it started: the
+load average, a speed probe (the best of three timings of a fixed
+pure-Python loop: on a shared VM the same work takes up to twice as long
+from one hour to the next, so compare runs of like speed) and the share
+of CPU time the host took from this VM during the run (``steal``).
 
 Figures (worst over the robots): plant ticks without a new command from a
-robot, firmware overruns, wake-up lateness p99, feedback-to-voltage p99;
+robot, firmware overruns, wake-up lateness p99, feedback-to-voltage p99,
+the round trip the plant sees (a robot's sample sent to its next
+command's arrival on the bus, ``sync_to_command_us``);
 the rig's own: plant tick lateness p99, the plant's CAN send of a tick
 p99, late plant ticks, cycles whose feedback the rig delivered late, and
 the machine load (every rig process's CPU over period x CPUs, the
@@ -66,6 +72,27 @@ def stop_hogs(hogs: list[subprocess.Popen[bytes]]) -> None:
         hog.wait()
 
 
+def speed_probe_ms(rounds: int = 3) -> float:
+    """The machine's speed now: the best of ``rounds`` timings of a fixed pure-Python loop [ms]. On a
+    shared VM it varies by 2x within an hour (measured: 148-311 ms), so runs are compared at like speed."""
+    best = float("inf")
+    for _ in range(rounds):
+        start, total = time.perf_counter(), 0
+        for i in range(1_000_000):
+            total += i * i
+        best = min(best, time.perf_counter() - start)
+    return 1e3 * best
+
+
+def steal_ticks() -> int | None:
+    """The CPU time the host took from this VM so far [clock ticks] (``steal`` in ``/proc/stat``)."""
+    try:
+        fields = Path("/proc/stat").read_text(encoding="ascii").split("\n", 1)[0].split()
+        return int(fields[8])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def _p99(stats: Any) -> float:
     return float(stats["p99_us"]) if isinstance(stats, dict) and stats.get("p99_us") is not None else float("nan")
 
@@ -94,6 +121,7 @@ def figures(timing: dict[str, Any], period_ns: int) -> dict[str, Any]:
         "f2v_p99": max(_p99(r.get("feedback_to_voltage_us")) for r in robots),
         "plant_late_p99": _p99(plant.get("tick_lateness_us")),
         "plant_send_p99": _p99(plant.get("can_send_us")),
+        "round_trip_p99": max((_p99(r) for r in plant.get("sync_to_command_us") or []), default=float("nan")),
         "plant_late": 100 * plant.get("late_ticks", 0) / ticks,
         "rig_late_feedback": max(100 * r.get("rig_late_feedback_cycles", 0) / r["ticks"] for r in robots),
         "neighbour_lost": max(100 * r.get("stale_neighbour_ticks", 0) / r["ticks"] for r in robots),
@@ -129,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for hog in hogs_on:
         for policy in policies:
-            load = os.getloadavg()
+            load, probe = os.getloadavg(), speed_probe_ms()
+            steal_before, wall_before = steal_ticks(), time.monotonic()
             with tempfile.TemporaryDirectory(prefix="bench_realtime_") as tmp:
                 out = args.out / f"{policy}-{'hog' if hog else 'idle'}" if args.out else Path(tmp)
                 hogs = start_hogs(args.duration + 60.0) if hog else []
@@ -140,18 +169,25 @@ def main(argv: list[str] | None = None) -> int:
             if outcome.record is None or outcome.failure:
                 print(f"run ({policy}, hog {'on' if hog else 'off'}) failed: {outcome.failure}", file=sys.stderr)
                 return 1
+            steal_after = steal_ticks()
+            steal = None if steal_before is None or steal_after is None else (
+                100 * (steal_after - steal_before) / os.sysconf("SC_CLK_TCK")
+                / ((time.monotonic() - wall_before) * (os.cpu_count() or 1)))
             formation = evaluate(scenario, outcome.record.truth)["objectives"]["iii_formation"]
             rows.append((policy, hog, load, {**figures(outcome.record.timing, scenario.period_ns),
-                                             "iii": formation["pass"], "e_l": formation["max_distance_error_m"]}))
+                                             "iii": formation["pass"], "e_l": formation["max_distance_error_m"],
+                                             "probe_ms": probe, "steal": steal}))
             time.sleep(2.0)  # let the load settle between runs
-    print("\n| policy | CPU hog | load avg before (1/5/15 min) | plant ticks without a new command | firmware "
-          "overruns | wake-up lateness p99 | feedback->voltage p99 | plant tick lateness p99 | plant CAN send "
-          "p99 | late plant ticks | feedback late (rig) | machine load | rig kept | firmware kept | ticks with a "
-          "neighbour lost | (iii) worst e_l in its window |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("\n| policy | CPU hog | load avg before (1/5/15 min) | speed probe before | steal | plant ticks without "
+          "a new command | firmware overruns | wake-up lateness p99 | feedback->voltage p99 | sample->command p99 "
+          "(plant) | plant tick lateness p99 | plant CAN send p99 | late plant ticks | feedback late (rig) | machine "
+          "load | rig kept | firmware kept | ticks with a neighbour lost | (iii) worst e_l in its window |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for policy, hog, load, f in rows:
         print(f"| {policy} | {'on' if hog else 'off'} | {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} "
+              f"| {f['probe_ms']:.0f} ms | {_percent(f['steal'])} "
               f"| {f['missing']:.2f} % | {f['overruns']:.2f} % | {f['wake_p99']:.0f} us | {f['f2v_p99']:.0f} us "
+              f"| {f['round_trip_p99']:.0f} us "
               f"| {f['plant_late_p99']:.0f} us | {f['plant_send_p99']:.0f} us | {f['plant_late']:.2f} % "
               f"| {f['rig_late_feedback']:.2f} % | {_percent(f['machine_load'])} | {'yes' if f['rig_kept'] else 'no'} "
               f"| {'yes' if f['firmware_kept'] else 'no'} | {f['neighbour_lost']:.2f} % | {_metres(f['e_l'])} "
