@@ -408,7 +408,7 @@ class PhaseRule:
     runs on stale feedback because of the rig: either the sample is there
     in time, or the miss is the rig's and is counted as such.
 
-    :meth:`for_robot` spreads a fleet's offsets over a quarter period (the
+    :meth:`for_robot` spreads a fleet's offsets over T/8..T/2 (the
     feedback deadline stays T/2 after the sample is due for all), in
     the order the plant sends the robots' samples (robot k's k-th): on the
     robots each firmware has a CPU of its own, on the rig five share two,
@@ -450,19 +450,25 @@ class PhaseRule:
 
     @classmethod
     def for_robot(cls, period_ns: int, robot: int, robots: int) -> PhaseRule:
-        """The rule of robot ``robot`` of ``robots``: offset ``T/4 + robot * T / (4 robots)``, and a wait
+        """The rule of robot ``robot`` of ``robots``: offset ``T/8 + robot * 3T / (8 robots)``, and a wait
         up to the same feedback deadline ``T/2`` after the sample is due for every robot (the rig's
         budget is the same for all; only the cycles' nominal starts are spread).
 
+        Three eighths, not a quarter: five cycles of about 0.35 ms of CPU on two CPUs are served one
+        every 0.17 ms or so, and starts 0.1 ms apart (a quarter period from T/4 on) queued the later
+        robots behind the earlier ones. Measured in five interleaved pairs of 30 s runs
+        (``tools.bench_realtime --policy fifo --hog off``), plant ticks without a new command 2.7-10.7 %
+        against 6.8-15.8 %, lower in four pairs of five (the fifth ran on a machine twice as slow).
+
         >>> rules = [PhaseRule.for_robot(2_000_000, k, 5) for k in range(5)]
         >>> [r.offset_ns for r in rules], {r.offset_ns + r.wait_ns for r in rules}
-        ([500000, 600000, 700000, 800000, 900000], {1000000})
+        ([250000, 400000, 550000, 700000, 850000], {1000000})
         """
         if not 0 <= robot < robots:
             raise ClockError(f"robot must be in 0..{robots - 1}, got {robot}")
-        quarter = period_ns // 4
-        offset = quarter + robot * quarter // robots
-        return cls(period_ns, offset, 2 * quarter - offset)
+        eighth = period_ns // 8
+        offset = eighth + robot * 3 * eighth // robots
+        return cls(period_ns, offset, 2 * (period_ns // 4) - offset)
 
     def deadline_ns(self, anchor_ns: int, cycle: int) -> int:
         """Deadline of cycle ``cycle`` [ns], on the clock of ``anchor_ns`` (sample 0's arrival)."""

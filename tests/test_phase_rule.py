@@ -72,9 +72,9 @@ def test_a_command_from_a_cycle_started_by_its_feedback_deadline_reaches_the_nex
         for rule in rules:
             for k in (0, 1, 1000):
                 assert rule.feedback_deadline_ns(first_delivery, k) + cost < (k + 1) * T
-        # the fleet's deadlines spread over a quarter period, in the robots' order, none at the same instant
+        # the fleet's deadlines spread over three eighths of a period, in the robots' order, none at one instant
         offsets = [rule.offset_ns for rule in rules]
-        assert offsets == sorted(set(offsets)) and offsets[0] == T // 4 and offsets[-1] < T // 2
+        assert offsets == sorted(set(offsets)) and offsets[0] == T // 8 and offsets[-1] < T // 2
     with pytest.raises(ClockError):
         PhaseRule.for_robot(T, 5, 5)
 
