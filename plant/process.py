@@ -222,7 +222,9 @@ class PlantRig:
 
         The newest one's round trip goes to ``sync_to_command_us``: from this robot's last sample sent
         to the command's arrival on the bus (its receive stamp), the part of its period that the
-        medium both ways and the firmware's cycle took, as the drivers see it."""
+        medium both ways and the firmware's cycle took, as the drivers see it. A command carries no
+        tick: one that missed its latch is in ``missing_commands``, and its own lateness is not known
+        (latched a tick later, it is timed from the sample after the one it came from)."""
         k = self.robots[i]
         received = [(arb, data, stamp) for arb, data, stamp in self.readers[i].drain() if arb in self.cmd_ids]
         commands = [(arb, data) for arb, data, _ in received]
