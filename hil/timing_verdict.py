@@ -36,7 +36,11 @@ Told beside the checks, not judged: the machine-wide stalls of the run
 (``runtime.timing.machine_stalls``, from the firmware traces), where no
 firmware recorded a tick for over two periods (after the first 0.1 s),
 the longest with the simulated time they followed, to lay beside a run's
-error episodes.
+error episodes; and each robot's round trip as the drivers see it (the
+plant's ``sync_to_command_us`` at p99: its sample out to its next
+command's arrival), against the period: the medium both ways and the
+firmware's cycle, with its phase offset, in one figure, so it belongs to
+neither side alone.
 
 A figure a run did not record (an older run directory, a process that
 died) is ``None`` and its check is not judged (``pass`` None); a side is
@@ -165,9 +169,15 @@ def timing_verdict(timing: dict[str, Any], mode: str, period_ns: int) -> dict[st
                    LIMITS["missing_commands"], "fraction"),
         ]
     stalls = timing.get("machine_stalls")
+    trips, ids = plant.get("sync_to_command_us"), plant.get("robots")
+    round_trip = [{"robot": k, "p99_us": p99} for k, t in zip(ids, trips, strict=True)
+                  if (p99 := _p99(t)) is not None] if isinstance(trips, list) and isinstance(ids, list) \
+        and len(trips) == len(ids) else []
     return {"applicable": True, "reason": None, "limits": LIMITS,
             # where no firmware ran at all (runtime.timing.machine_stalls): told, not judged
             "machine_stalls": stalls if isinstance(stalls, dict) else None,
+            # sample out to the next command in, as the plant saw it: told, not judged
+            "round_trip_p99_us": round_trip or None, "period_us": period_ns / 1_000,
             "rig": {"kept": all(c["pass"] is True for c in rig), "checks": rig},
             "firmware": {"kept": all(c["pass"] is True for c in firmware), "checks": firmware}}
 
@@ -212,4 +222,9 @@ def verdict_lines(verdict: dict[str, Any] | None) -> list[str]:
                               for w in stalls["worst"])
             lines.append(f"- Machine-wide stalls ({over}): {stalls['count']}, "
                          f"{stalls['total_us'] / 1000:.0f} ms in all; the longest {worst}.")
+    trips = verdict.get("round_trip_p99_us")
+    if trips:
+        lines.append("- The round trip the drivers saw (a robot's sample out to its next command's arrival), "
+                     "p99: " + ", ".join(f"robot {t['robot']} {t['p99_us']:.0f} us" for t in trips)
+                     + f", of a {verdict['period_us']:.0f} us period.")
     return lines

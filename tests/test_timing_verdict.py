@@ -125,6 +125,20 @@ def test_machine_wide_stalls_are_told_beside_the_checks_not_judged() -> None:
     assert "Machine-wide" not in "\n".join(verdict_lines(timing_verdict(_timing(), "realtime", PERIOD_NS)))
 
 
+def test_the_round_trip_the_drivers_saw_is_told_per_robot_not_judged() -> None:
+    timing = _timing()
+    timing["plant"]["robots"] = [0, 1]
+    timing["plant"]["sync_to_command_us"] = [{"count": 9_980, "p99_us": 1_196.6}, {"count": 9_980, "p99_us": 2_400.0}]
+    v = timing_verdict(timing, "realtime", PERIOD_NS)
+    assert v["rig"]["kept"] and v["firmware"]["kept"]  # even beyond the period: not a check of either side
+    assert v["round_trip_p99_us"] == [{"robot": 0, "p99_us": 1_196.6}, {"robot": 1, "p99_us": 2_400.0}]
+    assert ("- The round trip the drivers saw (a robot's sample out to its next command's arrival), p99: "
+            "robot 0 1197 us, robot 1 2400 us, of a 2000 us period.") in "\n".join(verdict_lines(v))
+    timing["plant"]["sync_to_command_us"] = [{"count": 0, "p99_us": None}] * 2  # recorded none (older runs)
+    assert timing_verdict(timing, "realtime", PERIOD_NS)["round_trip_p99_us"] is None
+    assert "round trip" not in "\n".join(verdict_lines(timing_verdict(_timing(), "realtime", PERIOD_NS)))
+
+
 def test_a_run_that_recorded_no_cpu_count_has_no_machine_load_check() -> None:
     timing = _with_cpu(_timing(), 3_900.0, cpus=2)
     del timing["launcher"]["cpus"]  # a run directory from before 2026-12-22
