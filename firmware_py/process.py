@@ -436,8 +436,8 @@ class FirmwareProcess:
             sync = self._take_frames(timeout_s=0.5)
             if sync is not None and sync.tick == 0:
                 break
-        # The phase rule (runtime.clock.PhaseRule): cycle k a quarter period (and this robot's share of
-        # another) after sample k is due, waiting for it if it is late, up to its feedback deadline.
+        # The phase rule (runtime.clock.PhaseRule): cycle k an eighth of a period (and this robot's share
+        # of three more) after sample k is due, waiting for it if it is late, up to its feedback deadline.
         # sample 0 arrived: when its SYNC reached the bus (its receive stamp), not when we read it;
         # then the floor of the later samples' deliveries (runtime.clock.SampleAnchor)
         stamp = self._sync_stamp_s
