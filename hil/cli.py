@@ -97,8 +97,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     kill = _kill_spec(args.kill_robot, scenario) if args.kill_robot is not None else None
     record: RunRecord | None
     if args.mode == "inprocess":
-        if kill is not None or args.can != "auto" or args.rt_policy != "none":
-            raise UsageError("--kill-robot, --can and --rt-policy need a rig mode (--mode lockstep or realtime)")
+        if kill is not None or args.can != "auto" or args.rt_policy != "none" or args.rt_focus is not None:
+            raise UsageError("--kill-robot, --can, --rt-policy and --rt-focus need a rig mode "
+                             "(--mode lockstep or realtime)")
         from hil.inprocess import check_inprocess, run_inprocess
 
         check_inprocess(scenario)  # before anything is written
@@ -107,18 +108,27 @@ def _cmd_run(args: argparse.Namespace) -> int:
         record, failure, written = run_inprocess(scenario, progress=not args.quiet, trace_dir=out), None, False
         interrupted = 0
     else:
-        from hil.launcher import RigError, RigSetupError, check_rig_faults, check_rt_policy, run_rig, use_kernel_can
+        from hil.launcher import (
+            RigError,
+            RigSetupError,
+            check_rig_faults,
+            check_rt_focus,
+            check_rt_policy,
+            run_rig,
+            use_kernel_can,
+        )
 
         try:
             check_rig_faults(scenario, args.mode)
             use_kernel_can(args.can, scenario.robot_count)
+            check_rt_focus(args.rt_focus, args.rt_policy, args.mode, range(scenario.robot_count))
             check_rt_policy(args.rt_policy)  # refused: one line, exit 2, nothing started or written
         except RigSetupError as exc:
             raise UsageError(str(exc)) from None
         _prepare_out(out, args.force)
         try:
             outcome = run_rig(scenario, args.mode, out, progress=not args.quiet, can=args.can,
-                              kill_robot_at=kill, rt_policy=args.rt_policy)
+                              kill_robot_at=kill, rt_policy=args.rt_policy, rt_focus=args.rt_focus)
         except RigError as exc:
             print(f"formation-sil: {exc}", file=sys.stderr)
             return 3
@@ -280,6 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "of its own; fifo-rig the medium and the plant only (the firmware keeps the default); "
                           "exits 2 where that is not permitted (needs CAP_SYS_NICE or ulimit -r, "
                           "CAP_IPC_LOCK or ulimit -l). Default none: the kernel's default scheduling")
+    run.add_argument("--rt-focus", type=int, metavar="K",
+                     help="with --mode realtime --rt-policy fifo: robot K's firmware, the one under test, runs "
+                          "above the other firmware and the Zenoh router (below the plant and the medium), so "
+                          "that its timing figures are its own and not the queueing of the fleet's")
     run.add_argument("--seed", type=int, help="override the scenario seed")
     run.add_argument("--out", metavar="DIR", help="run directory (default runs/<name>-<mode>-<time>)")
     run.add_argument("--force", action="store_true", help="write into a non-empty --out")

@@ -53,6 +53,7 @@ from runtime.realtime import (
     RtError,
     RtPermissionError,
     RtSettings,
+    firmware_settings,
     lower_threads,
     observe,
     probe,
@@ -233,6 +234,17 @@ def _observe_threads(tids: list[int]) -> dict[str, Any]:
             "priorities": sorted({s["priority"] for s in seen})}
 
 
+def check_rt_focus(focus: int | None, policy: str, mode: str, robots: Sequence[int]) -> None:
+    """``--rt-focus K``: a robot of this run (of this host's), with ``--rt-policy fifo`` in real time."""
+    if focus is None:
+        return
+    if policy != "fifo" or mode != "realtime":
+        raise RigSetupError(f"--rt-focus {focus} needs --mode realtime and --rt-policy fifo (it raises that "
+                            f"robot's firmware above the others'), got --mode {mode} --rt-policy {policy}")
+    if focus not in robots:
+        raise RigSetupError(f"--rt-focus {focus}: not a robot of this run (robots {', '.join(map(str, robots))})")
+
+
 def check_rt_policy(policy: str) -> dict[str, RtSettings | None] | None:
     """The real-time plan of ``--rt-policy`` (``runtime.realtime.rt_plan``), checked in a child
     process like the rig's (same user, capabilities and limits) before anything starts.
@@ -262,7 +274,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
             ready_timeout_s: float = READY_TIMEOUT_S, command_timeout_s: float = COMMAND_TIMEOUT_S,
             zenoh_security: bool = True, rt_policy: str = "none", robots: Sequence[int] | None = None,
             router: ZenohRouter | None = None, fleet_start: str | None = None,
-            on_progress: Callable[[float], None] | None = None) -> RigOutcome:
+            on_progress: Callable[[float], None] | None = None, rt_focus: int | None = None) -> RigOutcome:
     """Run ``scenario`` as separate processes in ``mode`` (lockstep or realtime).
 
     ``can``: ``auto`` (kernel vcan if every ``vcanN`` exists, else the
@@ -281,7 +293,9 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     ``rt_policy``: ``none`` (the default scheduling), ``fifo`` (``runtime.realtime``: the medium,
     the plant and every firmware under SCHED_FIFO, memory locked, pinned where it helps) or
     ``fifo-rig`` (the medium and the plant only); refused
-    before anything starts where it is not permitted (``RigSetupError``).
+    before anything starts where it is not permitted (``RigSetupError``). ``rt_focus``, with ``fifo``
+    in real time: the robot whose firmware a timing test singles out, run above the other firmware
+    (``runtime.realtime.firmware_settings``).
 
     A host of a fleet spread over several hosts (``hil.host``): ``robots``, the robots it runs (the plant
     of those robots' drivers and buses, their firmware; by default all), and ``router``, the host's
@@ -303,6 +317,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
     if kill_robot_at is not None and not (kill_robot_at[0] in local and kill_robot_at[1] >= 0.0):
         raise RigSetupError(f"kill_robot_at needs a robot of {local} and a time >= 0 s, got {kill_robot_at}")
     check_rig_faults(scenario, mode)
+    check_rt_focus(rt_focus, rt_policy, mode, local)
     plan = check_rt_policy(rt_policy)
     crashes = CrashSchedule(scenario)
     outcome_restarts = [0] * n
@@ -358,9 +373,10 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                     own = credential_files.by_principal[principal] if credential_files else None
                     return RigArgs(**{**args.__dict__, **changes, "zenoh_credentials": own}).to_argv()
 
-                fw_rt, plant_rt = (plan["firmware"], plan["plant"]) if plan else (None, None)
+                plant_rt = plan["plant"] if plan else None
                 firmware = {k: _spawn(f"robot{k}", ["-m", "firmware_py.process",
-                                                    *argv_of(robot_principal(k), robot=k, rt=fw_rt)],
+                                                    *argv_of(robot_principal(k), robot=k,
+                                                             rt=firmware_settings(plan, k, rt_focus))],
                                       logs, lifeline) for k in local}
                 children.extend(firmware.values())
                 subset = None if robots is None else tuple(local)
@@ -384,7 +400,8 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                     outcome_restarts[k] += 1
                     child = _spawn(f"robot{k}-restart{outcome_restarts[k]}",
                                    ["-m", "firmware_py.process",
-                                    *argv_of(robot_principal(k), robot=k, restart=True, rt=fw_rt)],
+                                    *argv_of(robot_principal(k), robot=k, restart=True,
+                                             rt=firmware_settings(plan, k, rt_focus))],
                                    logs, lifeline)
                     children.append(child)
                     outcome.children[child.name] = child.pid
@@ -400,7 +417,7 @@ def run_rig(scenario: Scenario, mode: str, out: Path, *, progress: bool = True, 
                             seen[child.name] = None  # gone meanwhile
                     if router_rt is not None:  # and the router's threads Zenoh started since (its
                         raise_threads(zenoh_threads(), router_rt.priority)  # runtimes start as links come)
-                    outcome.scheduling = {"policy": rt_policy, "observed": seen,
+                    outcome.scheduling = {"policy": rt_policy, "focus": rt_focus, "observed": seen,
                                           "zenoh_router_threads": _observe_threads(zenoh_threads()),
                                           "plan": None if plan is None else {
                                               role: None if s is None else dataclasses.asdict(s)

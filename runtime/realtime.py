@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import dataclasses
 import errno
 import os
 import re
@@ -95,8 +96,9 @@ POLICIES = ("none", "fifo", "fifo-rig")
 and every firmware) or ``fifo-rig`` (the medium and the plant only: the firmware, the code under test,
 keeps the default scheduling and competes with the machine's other work as it would with nothing done)."""
 
-FIFO_PRIORITIES = {"medium": 45, "plant": 44, "router": 40, "firmware": 40}
-"""SCHED_FIFO priority of each kind of rig process (1..99, higher runs first); see the module notes."""
+FIFO_PRIORITIES = {"medium": 45, "plant": 44, "focus": 42, "router": 40, "firmware": 40}
+"""SCHED_FIFO priority of each kind of rig process (1..99, higher runs first); see the module notes.
+``focus``: the one firmware a timing test singles out (``--rt-focus``, :func:`firmware_settings`)."""
 
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4  # <sys/mman.h>
 
@@ -172,6 +174,29 @@ def rt_plan(policy: str, cpu_count: int | None) -> dict[str, RtSettings | None] 
         # threads of the launcher's process: no memory lock (that would be the whole launcher's)
         "router": RtSettings(FIFO_PRIORITIES["router"], None, lock_memory=False) if policy == "fifo" else None,
     }
+
+
+def firmware_settings(plan: dict[str, RtSettings | None] | None, robot: int, focus: int | None) -> RtSettings | None:
+    """Robot ``robot``'s firmware settings under ``plan``: the plan's, or for the firmware under test
+    (``focus``, ``--rt-focus``) the same at :data:`FIFO_PRIORITIES` ``["focus"]``, above the other
+    firmware and the router, below the plant and the medium.
+
+    Why: the rig's processes want about 70-80 % of two CPUs at 500 Hz, and at one priority the five
+    firmware share the queueing (measured: every robot misses the targets of issue 13). Ranked, the
+    higher ones keep their deadlines and the lowest starve (priorities 39-43 by robot: robots 3 and
+    4 met every target, robot 0 had a third of its ticks without a command). A timing test of one
+    firmware raises that one; the others still close the formation around it.
+
+    >>> plan = rt_plan("fifo", 2)
+    >>> firmware_settings(plan, 1, focus=1).priority, firmware_settings(plan, 0, focus=1).priority
+    (42, 40)
+    >>> firmware_settings(None, 1, focus=None) is None
+    True
+    """
+    settings = None if plan is None else plan["firmware"]
+    if settings is None or robot != focus:
+        return settings
+    return dataclasses.replace(settings, priority=FIFO_PRIORITIES["focus"])
 
 
 _ZENOH_THREAD = re.compile(r"(app|acc|tx|rx|net)-[0-9]+")

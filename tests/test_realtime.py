@@ -23,11 +23,11 @@ from firmware_py.process import CYCLE_SECTIONS
 from hil.launcher import RigSetupError, check_rt_policy, run_rig
 from hil.timing_verdict import timing_verdict
 from plant.process import TICK_SECTIONS
-from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, probe, rt_plan, zenoh_threads
+from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, firmware_settings, probe, rt_plan, zenoh_threads
 from runtime.rigargs import RigArgs, parse_rig_args
 from runtime.scenario import load_scenario
 from runtime.tracelog import read_trace, trace_path
-from tools.bench_realtime import figures, start_hogs, stop_hogs
+from tools.bench_realtime import figures, robot_figures, start_hogs, stop_hogs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -137,6 +137,45 @@ def test_launcher_refuses_an_unknown_policy_before_anything_runs(tmp_path) -> No
     assert not (tmp_path / "run").exists()
 
 
+def test_the_firmware_under_test_needs_fifo_in_real_time_and_a_robot_of_the_run(tmp_path) -> None:  # noqa: ANN001
+    scenario = load_scenario().with_overrides(duration_s=0.2)
+    for mode, policy, focus, why in (("realtime", "none", 1, "needs --mode realtime and --rt-policy fifo"),
+                                     ("lockstep", "fifo", 1, "needs --mode realtime and --rt-policy fifo"),
+                                     ("realtime", "fifo", 5, "not a robot of this run")):
+        with pytest.raises(RigSetupError, match=why):
+            run_rig(scenario, mode, tmp_path / "run", rt_policy=policy, rt_focus=focus)
+        assert not (tmp_path / "run").exists()  # refused before anything is written
+    out = tmp_path / "cli"
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--mode", "realtime", "--rt-focus", "2",
+                           "--duration", "1", "--out", str(out), "--quiet"], capture_output=True, text=True,
+                          timeout=60, check=False)
+    assert done.returncode == 2 and not out.exists()
+    assert done.stderr.strip().splitlines() == [
+        "formation-sil: --rt-focus 2 needs --mode realtime and --rt-policy fifo (it raises that robot's firmware "
+        "above the others'), got --mode realtime --rt-policy none"]
+    plan = rt_plan("fifo", 2)
+    assert plan is not None and plan["firmware"] is not None
+    focused = firmware_settings(plan, 3, focus=3)
+    assert focused is not None and FIFO_PRIORITIES["plant"] > focused.priority > plan["router"].priority  # type: ignore[union-attr]
+    assert focused.cpus == plan["firmware"].cpus and firmware_settings(plan, 2, focus=3) == plan["firmware"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+@pytest.mark.skipif(not _permitted(), reason="SCHED_FIFO and mlockall are not permitted to this process")
+def test_the_firmware_under_test_runs_above_the_others(tmp_path) -> None:  # noqa: ANN001
+    outcome = run_rig(load_scenario().with_overrides(duration_s=1.0), "realtime", tmp_path, progress=False,
+                      rt_policy="fifo", rt_focus=1)
+    assert_all_gone(outcome.children)
+    assert outcome.failure is None, outcome.failure
+    assert outcome.scheduling is not None and outcome.scheduling["focus"] == 1
+    seen = outcome.scheduling["observed"]
+    assert {k: seen[f"robot{k}"]["priority"] for k in range(5)} == {
+        0: FIFO_PRIORITIES["firmware"], 1: FIFO_PRIORITIES["focus"], 2: FIFO_PRIORITIES["firmware"],
+        3: FIFO_PRIORITIES["firmware"], 4: FIFO_PRIORITIES["firmware"]}
+    assert seen["plant"]["priority"] > seen["robot1"]["priority"] and seen["robot1"]["policy"] == "SCHED_FIFO"
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 @pytest.mark.skipif(not _permitted(), reason="SCHED_FIFO and mlockall are not permitted to this process")
@@ -235,3 +274,6 @@ def test_the_benchmark_reports_the_worst_robot_and_each_sides_verdict() -> None:
     f = figures(timing, 2_000_000)
     assert f["neighbour_lost"] == 2.5 and f["machine_load"] == pytest.approx(50.0)
     assert f["rig_kept"] is False and f["firmware_kept"] is False  # 0.2 % late ticks; robot 1 missing 3 %
+    assert f["round_trip_p99"] != f["round_trip_p99"]  # NaN: no round trip recorded
+    timing["plant"]["robots"] = [0, 1]  # --rt-focus: one robot's own figures, not the worst
+    assert robot_figures(timing, 0) == {"missing": 0.3, "overruns": 0.0, "wake_p99": 100.0, "f2v_p99": 500.0}

@@ -1,7 +1,7 @@
 """Benchmark of real-time rig runs: with and without ``--rt-policy fifo``, on an idle and on a loaded machine.
 
     python -m tools.bench_realtime [--duration S] [--scenario FILE] [--policy none|fifo|fifo-rig|both|all]
-                                   [--hog off|on|both] [--out DIR]
+                                   [--hog off|on|both] [--out DIR] [--rt-focus K]
 
 Runs ``formation-sil run --mode realtime`` (the default scenario, or
 ``--scenario``) for each combination asked, one after the other: the
@@ -34,6 +34,10 @@ The SCHED_FIFO runs hold both CPUs above every ordinary process for their
 duration (the kernel's RT throttling keeps 5 % for the rest): other work
 on the machine waits meanwhile. Exit status 2 where the policy is not
 permitted (``--policy none`` needs no permission).
+
+``--rt-focus K``: the ``fifo`` runs raise robot K's firmware above the
+others (``formation-sil run --rt-focus``), and robot K's own four figures
+follow the table: what a timing test of that one firmware sees.
 """
 
 from __future__ import annotations
@@ -109,6 +113,15 @@ def _verdict(passed: bool | None) -> str:
     return "not evaluated" if passed is None else "pass" if passed else "fail"
 
 
+def robot_figures(timing: dict[str, Any], robot: int) -> dict[str, float]:
+    """The issue's four figures of one robot of a real-time run (``--rt-focus``: the firmware under test)."""
+    plant = timing["plant"]
+    r = next(r for r in timing["robots"] if r["robot"] == robot)
+    return {"missing": 100 * plant["missing_commands"][plant["robots"].index(robot)] / plant["ticks"],
+            "overruns": 100 * r["overruns"] / r["ticks"], "wake_p99": _p99(r.get("wake_lateness_us")),
+            "f2v_p99": _p99(r.get("feedback_to_voltage_us"))}
+
+
 def figures(timing: dict[str, Any], period_ns: int) -> dict[str, Any]:
     """The issue's figures of one real-time run (worst robot), the rig's own, and the verdict."""
     plant, robots = timing["plant"], timing["robots"]
@@ -140,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--hog", choices=("off", "on", "both"), default="both",
                         help="a busy process per CPU beside the rig (default: without, then with)")
     parser.add_argument("--out", type=Path, help="keep the run directories here (default: temporary)")
+    parser.add_argument("--rt-focus", type=int, metavar="K",
+                        help="the fifo runs raise robot K's firmware above the others (formation-sil run "
+                             "--rt-focus); its own figures are printed after the table")
     args = parser.parse_args(argv)
     if not 0.5 <= args.duration <= 600:
         parser.error(f"--duration must be in [0.5, 600] s, got {args.duration}")
@@ -152,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"bench_realtime: {exc}", file=sys.stderr)
             return 2
     scenario = load_scenario(args.scenario).with_overrides(duration_s=args.duration)
+    if args.rt_focus is not None and not 0 <= args.rt_focus < scenario.robot_count:
+        parser.error(f"--rt-focus must be a robot of the scenario, 0..{scenario.robot_count - 1}")
     print(f"scenario {scenario.name}: {scenario.robot_count} robots, {scenario.control_rate_hz:.0f} Hz, "
           f"{args.duration:g} s real time per run; build: {formation_sil_native.status()}; {os.cpu_count()} CPUs")
     rows = []
@@ -163,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
                 out = args.out / f"{policy}-{'hog' if hog else 'idle'}" if args.out else Path(tmp)
                 hogs = start_hogs(args.duration + 60.0) if hog else []
                 try:
-                    outcome = run_rig(scenario, "realtime", out, progress=False, rt_policy=policy)
+                    outcome = run_rig(scenario, "realtime", out, progress=False, rt_policy=policy,
+                                      rt_focus=args.rt_focus if policy == "fifo" else None)
                 finally:
                     stop_hogs(hogs)
             if outcome.record is None or outcome.failure:
@@ -174,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
                 100 * (steal_after - steal_before) / os.sysconf("SC_CLK_TCK")
                 / ((time.monotonic() - wall_before) * (os.cpu_count() or 1)))
             formation = evaluate(scenario, outcome.record.truth)["objectives"]["iii_formation"]
-            rows.append((policy, hog, load, {**figures(outcome.record.timing, scenario.period_ns),
+            focus = None if args.rt_focus is None else robot_figures(outcome.record.timing, args.rt_focus)
+            rows.append((policy, hog, load, {**figures(outcome.record.timing, scenario.period_ns), "focus": focus,
                                              "iii": formation["pass"], "e_l": formation["max_distance_error_m"],
                                              "probe_ms": probe, "steal": steal}))
             time.sleep(2.0)  # let the load settle between runs
@@ -192,6 +212,14 @@ def main(argv: list[str] | None = None) -> int:
               f"| {f['rig_late_feedback']:.2f} % | {_percent(f['machine_load'])} | {'yes' if f['rig_kept'] else 'no'} "
               f"| {'yes' if f['firmware_kept'] else 'no'} | {f['neighbour_lost']:.2f} % | {_metres(f['e_l'])} "
               f"({_verdict(f['iii'])}) |")
+    if args.rt_focus is not None:
+        print(f"\nrobot {args.rt_focus}'s own figures (raised above the others in the fifo runs):\n")
+        print("| policy | CPU hog | plant ticks without a new command | overruns | wake-up lateness p99 | "
+              "feedback->voltage p99 |\n|---|---|---|---|---|---|")
+        for policy, hog, _load, f in rows:
+            r = f["focus"]
+            print(f"| {policy} | {'on' if hog else 'off'} | {r['missing']:.2f} % | {r['overruns']:.2f} % "
+                  f"| {r['wake_p99']:.0f} us | {r['f2v_p99']:.0f} us |")
     print(f"\ntargets (issue 13, with the policy): plant ticks without a new command <= {TARGETS['missing']} %, "
           f"overruns <= {TARGETS['overruns']} %, wake-up lateness p99 <= {TARGETS['wake_p99']:.0f} us, "
           f"feedback->voltage p99 <= {TARGETS['f2v_p99']:.0f} us (worst robot each)")
