@@ -142,13 +142,18 @@ def run_split(fleet: Fleet, duration_s: float, work: Path) -> dict[str, float]:
     first, last = samples
     assert first.veth is not None and last.veth is not None
     window = last.ticks["a"] - first.ticks["a"]
+    if window <= 0:
+        raise BenchError(f"no progress line of host a's plant between {SAMPLE_AT[0]:.0%} and {SAMPLE_AT[1]:.0%} "
+                         "of its ticks: the run is too short to measure; give a longer --duration")
     ticks = _ticks_of(work / "a" / "truth.csv")
     return {"window_ticks": window, "ticks": ticks,
             "a_to_b_per_tick": (last.veth[0] - first.veth[0]) / window,
             "b_to_a_per_tick": (last.veth[1] - first.veth[1]) / window,
             "whole_run_bytes": float(after[0] - before[0] + after[1] - before[1]),
-            **{f"cpu_{h}_per_tick": (last.cpu_s[h] - first.cpu_s[h]) / (last.ticks[h] - first.ticks[h])
-               for h in "ab"}}
+            # over the lead's window for both hosts: their plants run in step (lockstep), and a plant's
+            # progress line comes every 0.25 s of wall time, too coarse for the other host's window
+            # in a short run (both samples could read the same line: no ticks between them)
+            **{f"cpu_{h}_per_tick": (last.cpu_s[h] - first.cpu_s[h]) / window for h in "ab"}}
 
 
 def run_single(fleet: Fleet, duration_s: float, work: Path) -> dict[str, float]:
