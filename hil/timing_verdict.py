@@ -36,7 +36,8 @@ Told beside the checks, not judged: the machine-wide stalls of the run
 (``runtime.timing.machine_stalls``, from the firmware traces), where no
 firmware recorded a tick for over two periods (after the first 0.1 s),
 the longest with the simulated time they followed, to lay beside a run's
-error episodes; and each robot's round trip as the drivers see it (the
+error episodes; with ``--rt-focus K``, whether robot K, the firmware
+under test, kept its own checks; and each robot's round trip as the drivers see it (the
 plant's ``sync_to_command_us`` at p99: its sample out to its next
 command's arrival), against the period: the medium both ways and the
 firmware's cycle, with its phase offset, in one figure, so it belongs to
@@ -169,6 +170,10 @@ def timing_verdict(timing: dict[str, Any], mode: str, period_ns: int) -> dict[st
                    LIMITS["missing_commands"], "fraction"),
         ]
     stalls = timing.get("machine_stalls")
+    scheduling = timing.get("scheduling")
+    focus = scheduling.get("focus") if isinstance(scheduling, dict) else None
+    focused = [c for c in firmware  # "robot 1 overruns", "robot 1: plant ticks ...", never robot 10's
+               if isinstance(focus, int) and c["name"].startswith((f"robot {focus} ", f"robot {focus}:"))]
     trips, ids = plant.get("sync_to_command_us"), plant.get("robots")
     round_trip = [{"robot": k, "p99_us": p99} for k, t in zip(ids, trips, strict=True)
                   if (p99 := _p99(t)) is not None] if isinstance(trips, list) and isinstance(ids, list) \
@@ -178,6 +183,8 @@ def timing_verdict(timing: dict[str, Any], mode: str, period_ns: int) -> dict[st
             "machine_stalls": stalls if isinstance(stalls, dict) else None,
             # sample out to the next command in, as the plant saw it: told, not judged
             "round_trip_p99_us": round_trip or None, "period_us": period_ns / 1_000,
+            # --rt-focus: the firmware under test's own checks (also among the firmware's)
+            "focus": None if not focused else {"robot": focus, "kept": all(c["pass"] is True for c in focused)},
             "rig": {"kept": all(c["pass"] is True for c in rig), "checks": rig},
             "firmware": {"kept": all(c["pass"] is True for c in firmware), "checks": firmware}}
 
@@ -212,6 +219,10 @@ def verdict_lines(verdict: dict[str, Any] | None) -> list[str]:
         else:
             lines.append(f"- {label} **missed**: {len(bad)} of {len(checks)} checks; {meaning}.")
         lines += [f"  - {c['name']}: {_figure(c)} (limit {_limit(c)})" for c in bad]
+    focus = verdict.get("focus")
+    if focus:
+        lines.append(f"- Robot {focus['robot']}, the firmware under test (`--rt-focus`): "
+                     + ("**kept** every check of its own." if focus["kept"] else "**missed** (its checks above)."))
     stalls = verdict.get("machine_stalls")
     if stalls:
         over = f"no firmware recorded a tick for over {stalls['threshold_us'] / 1000:.0f} ms"

@@ -139,6 +139,19 @@ def test_the_round_trip_the_drivers_saw_is_told_per_robot_not_judged() -> None:
     assert "round trip" not in "\n".join(verdict_lines(timing_verdict(_timing(), "realtime", PERIOD_NS)))
 
 
+def test_the_firmware_under_test_is_told_apart() -> None:
+    timing = _timing()
+    timing["robots"][0]["overruns"] = 900  # robot 0 missed; robot 1, the one under test, kept its checks
+    timing["scheduling"] = {"policy": "fifo", "focus": 1}
+    v = timing_verdict(timing, "realtime", PERIOD_NS)
+    assert v["focus"] == {"robot": 1, "kept": True} and not v["firmware"]["kept"]
+    assert "- Robot 1, the firmware under test (`--rt-focus`): **kept** every check of its own." in \
+        "\n".join(verdict_lines(v))
+    timing["scheduling"]["focus"] = 0
+    assert timing_verdict(timing, "realtime", PERIOD_NS)["focus"] == {"robot": 0, "kept": False}
+    assert timing_verdict(_timing(), "realtime", PERIOD_NS)["focus"] is None  # no --rt-focus: not told
+
+
 def test_a_run_that_recorded_no_cpu_count_has_no_machine_load_check() -> None:
     timing = _with_cpu(_timing(), 3_900.0, cpus=2)
     del timing["launcher"]["cpus"]  # a run directory from before 2026-12-22
