@@ -43,11 +43,10 @@ from firmware_py.mavlink_port import UdpMavlinkPort
 from firmware_py.mavlink_vehicle import MavlinkConfig
 from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_ready
 from firmware_py.neighbour_table import NeighbourTable
-from protocols.can_codec import Sync
+from protocols.can_codec import Sync, wrap_int32
 from protocols.neighbour import NeighbourState
 from runtime.canbus import Frame, FrameReader, open_bus, quiet_socketcand_client_logs, send_frames
 from runtime.clock import (
-    TICK_MODULUS,
     PeriodicLoop,
     PhaseRule,
     SampleAnchor,
@@ -365,8 +364,7 @@ class FirmwareProcess:
         self._sync_tick = None
         if tick is None or not stamp:
             return 0
-        lag = (cycle - tick) % TICK_MODULUS  # SYNC carries the tick modulo 2^32: its full index near the cycle's
-        index = cycle - (lag - TICK_MODULUS if lag >= TICK_MODULUS // 2 else lag)
+        index = cycle - wrap_int32(cycle - tick)  # SYNC carries the tick modulo 2^32: its full index near the cycle's
         before = anchor.anchor_ns
         return anchor.observe(index, monotonic_of_stamp(round(stamp * 1e9), wall_clock_ns(), monotonic_ns())) - before
 

@@ -152,14 +152,16 @@ def timing_verdict(timing: dict[str, Any], mode: str, period_ns: int) -> dict[st
         cpus = timing["launcher"]["cpus"]
         rig.append(_check("rig", f"machine load (every rig process, firmware included, on {cpus} CPUs)", load,
                           LIMITS["machine_load"], "fraction"))
-    firmware = []
+    scheduling = timing.get("scheduling")
+    focus = scheduling.get("focus") if isinstance(scheduling, dict) else None
+    firmware, focused = [], []  # focused: --rt-focus, the firmware under test's own checks
     missing = plant.get("missing_commands") or []
     for r in robots:
         k, cycles = r.get("robot"), r.get("ticks")
         rig.append(_check("rig", f"robot {k} feedback delivered late",
                           _fraction(r.get("rig_late_feedback_cycles"), cycles), LIMITS["rig_late_feedback"],
                           "fraction"))
-        firmware += [
+        own = [
             _check("firmware", f"robot {k} overruns", _fraction(r.get("overruns"), cycles),
                    LIMITS["firmware_overruns"], "fraction"),
             _check("firmware", f"robot {k} wake-up lateness p99", _p99(r.get("wake_lateness_us")), quarter_us, "us"),
@@ -169,15 +171,15 @@ def timing_verdict(timing: dict[str, Any], mode: str, period_ns: int) -> dict[st
                    _fraction(missing[k], ticks) if isinstance(k, int) and k < len(missing) else None,
                    LIMITS["missing_commands"], "fraction"),
         ]
+        firmware += own
+        if isinstance(focus, int) and k == focus:
+            focused = own
     stalls = timing.get("machine_stalls")
-    scheduling = timing.get("scheduling")
-    focus = scheduling.get("focus") if isinstance(scheduling, dict) else None
-    focused = [c for c in firmware  # "robot 1 overruns", "robot 1: plant ticks ...", never robot 10's
-               if isinstance(focus, int) and c["name"].startswith((f"robot {focus} ", f"robot {focus}:"))]
     trips, ids = plant.get("sync_to_command_us"), plant.get("robots")
-    round_trip = [{"robot": k, "p99_us": p99} for k, t in zip(ids, trips, strict=True)
-                  if (p99 := _p99(t)) is not None] if isinstance(trips, list) and isinstance(ids, list) \
-        and len(trips) == len(ids) else []
+    round_trip = []
+    if isinstance(trips, list) and isinstance(ids, list) and len(trips) == len(ids):
+        round_trip = [{"robot": k, "p99_us": p99} for k, t in zip(ids, trips, strict=True)
+                      if (p99 := _p99(t)) is not None]
     return {"applicable": True, "reason": None, "limits": LIMITS,
             # where no firmware ran at all (runtime.timing.machine_stalls): told, not judged
             "machine_stalls": stalls if isinstance(stalls, dict) else None,

@@ -78,7 +78,7 @@ def stop_hogs(hogs: list[subprocess.Popen[bytes]]) -> None:
 
 def speed_probe_ms(rounds: int = 3) -> float:
     """The machine's speed now: the best of ``rounds`` timings of a fixed pure-Python loop [ms]. On a
-    shared VM it varies by 2x within an hour (measured: 148-311 ms), so runs are compared at like speed."""
+    shared VM it varies by 2x within an hour (measured: 51-114 ms), so runs are compared at like speed."""
     best = float("inf")
     for _ in range(rounds):
         start, total = time.perf_counter(), 0
