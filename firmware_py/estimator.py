@@ -67,6 +67,12 @@ class WheelOdometry:
         self._v_left = 0.0
         self._last_counts: tuple[int, int] | None = initial_counts
 
+    def start(self, feedback: WheelFeedbackSample) -> None:
+        """Take ``feedback`` (the drivers' sample 0) as the counts at the initial pose, unless a
+        reference is already set (a restart's checkpoint, an earlier sample)."""
+        if self._last_counts is None:
+            self._last_counts = (feedback.counts_right, feedback.counts_left)
+
     def update_sample(self, feedback: WheelFeedbackSample, dt_s: float) -> OdometryEstimate:
         """Advance the estimate with one tick's feedback (its counts), ``dt_s`` after the last."""
         return self.update(feedback.counts_right, feedback.counts_left, dt_s)
@@ -130,15 +136,21 @@ class TachometerOdometry(WheelOdometry):
         self._speed = (0.0, 0.0)  # last measured speeds [rad/s]
         self._started = initial_counts is not None  # a restart: its checkpoint's counts are the reference
 
-    def update_sample(self, feedback: WheelFeedbackSample, dt_s: float) -> OdometryEstimate:
-        """Advance the estimate with one tick's tachometer counts and measured speeds."""
-        tach_r, tach_l = feedback.counts_right, feedback.counts_left
-        speed_r, speed_l = feedback.speed_right_rad_s, feedback.speed_left_rad_s
+    def start(self, feedback: WheelFeedbackSample) -> None:
+        """Take ``feedback`` (the drivers' sample 0) as the tachometer counts and speeds at the initial
+        pose, unless a reference is already set (a restart's checkpoint, an earlier sample)."""
         if not self._started:
             self._started = True
-            self._last_counts = (tach_r, tach_l)
-            self._speed = (speed_r, speed_l)
+            self._last_counts = (feedback.counts_right, feedback.counts_left)
+            self._speed = (feedback.speed_right_rad_s, feedback.speed_left_rad_s)
+
+    def update_sample(self, feedback: WheelFeedbackSample, dt_s: float) -> OdometryEstimate:
+        """Advance the estimate with one tick's tachometer counts and measured speeds."""
+        if not self._started:
+            self.start(feedback)
             return self.estimate
+        tach_r, tach_l = feedback.counts_right, feedback.counts_left
+        speed_r, speed_l = feedback.speed_right_rad_s, feedback.speed_left_rad_s
         assert self._last_counts is not None
         steps_r = self._steps[0] + delta_int32(tach_r, self._last_counts[0])
         steps_l = self._steps[1] + delta_int32(tach_l, self._last_counts[1])

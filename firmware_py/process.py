@@ -47,6 +47,7 @@ from protocols.can_codec import Sync, wrap_int32
 from protocols.neighbour import NeighbourState
 from runtime.canbus import Frame, FrameReader, open_bus, quiet_socketcand_client_logs, send_frames
 from runtime.clock import (
+    FleetSlot,
     PeriodicLoop,
     PhaseRule,
     SampleAnchor,
@@ -124,7 +125,8 @@ class FirmwareProcess:
         self.wake_lateness = LatencyStats()
         self.ground = self._ground_link(args)
         self.mavlink_time = LatencyStats()
-        self._next_ground_s = 0.0
+        # the fleet takes turns (as runtime.clock.FleetSlot): robot k first at k / (n * rate)
+        self._next_ground_s = self.robot / (self.scenario.robot_count * MAVLINK_SERVICE_HZ)
         self.ticks_done = 0
         self.overruns = self.skipped = 0
         self.stale_cycles = 0  # real time: cycles without a new plant sample
@@ -434,6 +436,9 @@ class FirmwareProcess:
             sync = self._take_frames(timeout_s=0.5)
             if sync is not None and sync.tick == 0:
                 break
+        synced = self.frames.synced_sample
+        if synced is not None and synced[0] == 0 and synced[1] is not None:
+            self.core.start(synced[1])  # where the robot was placed, however late cycle 0 runs
         # The phase rule (runtime.clock.PhaseRule): cycle k an eighth of a period (and this robot's share
         # of three more) after sample k is due, waiting for it if it is late, up to its feedback deadline.
         # sample 0 arrived: when its SYNC reached the bus (its receive stamp), not when we read it;
@@ -442,6 +447,7 @@ class FirmwareProcess:
         anchor = SampleAnchor(period, monotonic_of_stamp(None if not stamp else round(stamp * 1e9),
                                                          wall_clock_ns(), monotonic_ns()))
         rule = PhaseRule.for_robot(period, self.robot, self.scenario.robot_count)
+        exchange = FleetSlot.for_robot(every, self.robot, self.scenario.robot_count)  # the fleet takes turns
         loop = PeriodicLoop(period, start_ns=rule.deadline_ns(anchor.anchor_ns, 0))
         last_tick = -1
         last_sample = None  # plant tick of the feedback used last (its SYNC follows it)
@@ -485,7 +491,7 @@ class FirmwareProcess:
             cpu.mark("can_out")
             self.trace.tick(self.core, tick, tick * period, out, neighbours)
             self.trace_cpu.add(cpu.mark("trace"))  # the section is the trace's CPU: one clock read for both
-            if tick // every != last_tick // every or last_tick < 0:
+            if exchange.due(tick, last_tick):
                 self._publish_state(tick, self.core.published_state())
             cpu.mark("neighbours_out")
             self._service_ground(self.config.tick_time_s(tick))

@@ -60,7 +60,7 @@ from firmware_py.neighbour_link import PresenceWatcher
 from firmware_py.process import FirmwareProcess
 from protocols.can_codec import Wheel
 from protocols.neighbour import liveliness_key_all, ready_key, ready_key_all
-from runtime.clock import PeriodicLoop, monotonic_ns, sleep_until_ns
+from runtime.clock import FleetSlot, PeriodicLoop, monotonic_ns, sleep_until_ns
 from runtime.rigargs import RigArgs, StopRequest
 from runtime.scenario import DRIVER_PROFILES, Scenario, ScenarioError, load_scenario
 from runtime.standalone import (
@@ -216,6 +216,7 @@ class StandaloneFirmware(FirmwareProcess):
         period, every = self.config.period_ns, self.scenario.exchange_every
         end_tick = None if duration_s is None else max(1, round(duration_s * 1e9 / period))
         loop = PeriodicLoop(period)
+        exchange = FleetSlot.for_robot(every, self.robot, self.scenario.robot_count)  # the fleet takes turns
         last_tick, last_stamp = -1, None
         for tick, deadline_ns, wake_ns in loop:
             if StopRequest.requested or (end_tick is not None and tick >= end_tick):
@@ -249,7 +250,7 @@ class StandaloneFirmware(FirmwareProcess):
                 elif self.commanding:
                     self._send_stop()  # disarmed (a ground station): stop now, then silence
                 self._record(tick, out, neighbours)
-                if last_tick < 0 or tick // every != last_tick // every:
+                if exchange.due(tick, last_tick):
                     self._publish_state(tick, self.core.published_state())
                 last_tick = tick
                 self.ticks_done = tick + 1

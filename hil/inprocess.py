@@ -128,7 +128,7 @@ def _run(scenario: Scenario, progress: bool, traces: list[TraceWriter] | None) -
     codec = profile.codec()
     plant = build_plant(scenario)
     n = scenario.robot_count
-    drivers = [profile.plant_drivers(codec) for _ in range(n)]
+    drivers = [profile.plant_drivers(codec, k, n) for k in range(n)]
     frames = [profile.firmware_frames(codec) for _ in range(n)]
     cores = [FirmwareCore(firmware_config(scenario, k)) for k in range(n)]
     published: dict[int, NeighbourState] = {k: core.initial_state() for k, core in enumerate(cores)}

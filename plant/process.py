@@ -100,7 +100,7 @@ class PlantRig:
         if not all(0 <= k < self.n for k in robots):
             raise ValueError(f"robots {robots}: the scenario has robots 0..{self.n - 1}")
         self.plant = build_plant(scenario, robots)
-        self.drivers = [profile.plant_drivers(codec) for _ in range(n)]
+        self.drivers = [profile.plant_drivers(codec, k, self.n) for k in robots]
         quiet_socketcand_client_logs()
         self.buses = [open_bus(args.bus_config(k)) for k in robots] if buses is None else buses
         if len(self.buses) != n:

@@ -60,7 +60,8 @@ class VescConfig:
 
     ``bus_voltage_v`` [V] input voltage; ``gear_ratio`` motor turns per wheel turn;
     ``pole_pairs`` of the motor; ``status_every`` / ``status_4_every`` plant ticks between
-    status rate 1 (STATUS, STATUS_5) and rate 2 (STATUS_4) sends; ``timeout_ns`` command
+    status rate 1 (STATUS, STATUS_5) and rate 2 (STATUS_4) sends, at the ticks ``status_slot``
+    / ``status_4_slot`` modulo those (each robot's own: ``runtime.clock.FleetSlot``); ``timeout_ns`` command
     timeout; ``max_duty`` duty limit; ``abs_current_max_a`` [A] over-current fault limit;
     ``min_vin_v`` / ``max_vin_v`` [V] input voltage fault limits; ``fault_stop_ns`` how long
     a fault ignores commands; ``temperature_c`` [degC] what STATUS_4 reports (not modelled).
@@ -71,6 +72,8 @@ class VescConfig:
     pole_pairs: int = 7
     status_every: int = 1
     status_4_every: int = 10
+    status_slot: int = 0
+    status_4_slot: int = 0
     timeout_ns: int = 500_000_000
     max_duty: float = 0.95
     abs_current_max_a: float = 130.0
@@ -84,6 +87,8 @@ class VescConfig:
                 and self.status_4_every > 0 and self.timeout_ns > 0 and 0 < self.max_duty <= 1
                 and self.abs_current_max_a > 0):
             raise ValueError("VESC settings must be positive (max_duty in (0, 1])")
+        if not (0 <= self.status_slot < self.status_every and 0 <= self.status_4_slot < self.status_4_every):
+            raise ValueError("VESC status slots must be in 0..status_every - 1 (0..status_4_every - 1)")
 
     @property
     def steps_per_wheel_rev(self) -> float:
@@ -199,7 +204,8 @@ class VescPair:
         """
         self._check_faults(currents_a, now_ns)
         cfg = self._config
-        rate_1, rate_2 = tick % cfg.status_every == 0, tick % cfg.status_4_every == 0
+        rate_1 = (tick - cfg.status_slot) % cfg.status_every == 0
+        rate_2 = (tick - cfg.status_4_slot) % cfg.status_4_every == 0
         frames: list[Frame] = []
         if not (rate_1 or rate_2):
             return frames

@@ -7,7 +7,8 @@ and uses only this interface, so the protocol is one seam:
 
 - ``codec()``: the bus's codec (``decode``, ``encode``, ``is_extended``, ``database``
   for candump and MCAP decoding), compiled from the profile's DBC;
-- ``plant_drivers(codec)``: one robot's emulated drivers for the plant
+- ``plant_drivers(codec, robot, robots)``: robot ``robot``'s emulated drivers for the plant, their
+  status frames in that robot's slot of the fleet (``runtime.clock.FleetSlot``)
   (``receive``, ``output``, ``tick_frames``, ``set_over_current`` (an injected fault),
   ``watchdog_trips``, ``rejected_commands``, ``over_current_trips``);
 - ``command_ids(codec)``: the frames a firmware sends each period (lockstep waits for all);
@@ -25,6 +26,7 @@ is on both buses; it is the rig's, not a driver's.
 from __future__ import annotations
 
 import abc
+from dataclasses import replace
 from typing import Any
 
 from firmware_py.can_frames import FirmwareFrames
@@ -33,6 +35,7 @@ from plant.driver import STATUS_PERIOD_S, DriverConfig, DriverPair
 from plant.vesc import VescConfig, VescPair
 from protocols.can_codec import RobotCanCodec
 from protocols.vesc_codec import VescCanCodec
+from runtime.clock import FleetSlot
 from runtime.scenario import Scenario
 
 Frame = tuple[int, bytes]
@@ -40,11 +43,11 @@ Frame = tuple[int, bytes]
 
 class ReferenceDrivers:
     """The reference driver pair as the plant drives a profile's drivers: per tick both wheels'
-    feedback frames, and every ``status_every`` ticks both drivers' status."""
+    feedback frames, and on the ticks of ``status`` both drivers' status."""
 
-    def __init__(self, codec: RobotCanCodec, config: DriverConfig, status_every: int) -> None:
+    def __init__(self, codec: RobotCanCodec, config: DriverConfig, status: FleetSlot) -> None:
         self.pair = DriverPair(codec, config)
-        self._status_every = status_every
+        self._status = status
 
     def receive(self, arbitration_id: int, data: bytes, now_ns: int) -> bool:
         return self.pair.receive(arbitration_id, data, now_ns)
@@ -58,7 +61,7 @@ class ReferenceDrivers:
     def tick_frames(self, tick: int, now_ns: int, counts: list[int], currents_a: list[float],
                     speeds_rad_s: list[float]) -> list[Frame]:
         frames = list(self.pair.feedback_frames(counts, currents_a))
-        if tick % self._status_every == 0:
+        if self._status.at(tick):
             frames.extend(self.pair.status_frames(now_ns))
         return frames
 
@@ -89,8 +92,8 @@ class DriverProfile(abc.ABC):
         """A fresh codec of this bus (compiled from the DBC)."""
 
     @abc.abstractmethod
-    def plant_drivers(self, codec: Any) -> Any:
-        """One robot's emulated drivers."""
+    def plant_drivers(self, codec: Any, robot: int = 0, robots: int = 1) -> Any:
+        """Robot ``robot``'s emulated drivers (of ``robots``: their status in its slot)."""
 
     @abc.abstractmethod
     def command_ids(self, codec: Any) -> frozenset[int]:
@@ -125,10 +128,11 @@ class ReferenceProfile(DriverProfile):
     def codec(self) -> RobotCanCodec:
         return RobotCanCodec.load_file()
 
-    def plant_drivers(self, codec: RobotCanCodec) -> ReferenceDrivers:
+    def plant_drivers(self, codec: RobotCanCodec, robot: int = 0, robots: int = 1) -> ReferenceDrivers:
         s = self.scenario
         status_every = max(1, round(STATUS_PERIOD_S / (s.period_ns * 1e-9)))
-        return ReferenceDrivers(codec, DriverConfig(bus_voltage_v=s.nominal.bus_voltage_v), status_every)
+        return ReferenceDrivers(codec, DriverConfig(bus_voltage_v=s.nominal.bus_voltage_v),
+                                FleetSlot.for_robot(status_every, robot, robots))
 
     def command_ids(self, codec: RobotCanCodec) -> frozenset[int]:
         return frozenset((codec.ids.motor_voltage_cmd,))
@@ -168,8 +172,11 @@ class VescProfile(DriverProfile):
             abs_current_max_a=d.vesc_abs_current_max_a,
         )
 
-    def plant_drivers(self, codec: VescCanCodec) -> VescPair:
-        return VescPair(codec, self.vesc_config())
+    def plant_drivers(self, codec: VescCanCodec, robot: int = 0, robots: int = 1) -> VescPair:
+        config = self.vesc_config()
+        return VescPair(codec, replace(
+            config, status_slot=FleetSlot.for_robot(config.status_every, robot, robots).slot,
+            status_4_slot=FleetSlot.for_robot(config.status_4_every, robot, robots).slot))
 
     def command_ids(self, codec: VescCanCodec) -> frozenset[int]:
         return codec.ids.commands

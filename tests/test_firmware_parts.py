@@ -7,7 +7,8 @@ import math
 import pytest
 
 from firmware_py.can_frames import FirmwareFrames
-from firmware_py.estimator import WheelOdometry
+from firmware_py.estimator import TachometerOdometry, WheelOdometry
+from firmware_py.firmware import WheelFeedbackSample
 from firmware_py.geometry import DriveGeometry
 from plant.driver import DriverConfig, DriverPair
 from protocols.can_codec import DriverFault, DriverState, RobotCanCodec, wrap_int32
@@ -39,6 +40,31 @@ def test_odometry_follows_an_arc_from_counts_across_the_int32_wrap() -> None:
     assert (est.x_m, est.y_m) == pytest.approx((x, y), abs=2e-4)
     assert est.theta_rad == pytest.approx(th, abs=2e-4)
     assert est.v_right_rad_s == pytest.approx(w_r, abs=0.1)
+
+
+@pytest.mark.parametrize("kind", [WheelOdometry, TachometerOdometry])
+def test_odometry_started_at_sample_0_keeps_the_motion_before_a_late_first_step(kind: type) -> None:
+    """A real-time cycle 0 that runs late steps first on a later sample: the counts of sample 0
+    (``start``) are where the robot was placed, so the ticks in between are not lost."""
+    cpr = 6 * 7 * 20 if kind is TachometerOdometry else CPR
+    w_r, w_l, dt = 3.0, 1.0, 0.002  # turning: a lost stretch would leave the heading off
+
+    def sample(k: int) -> WheelFeedbackSample:
+        counts = [math.floor(w * k * dt * cpr / math.tau) for w in (w_r, w_l)]
+        return WheelFeedbackSample(counts[0], counts[1], 0.0, 0.0, w_r, w_l)
+
+    started, unstarted = (kind(GEOM, cpr, (0.0, 0.0, 0.3), speed_filter_s=0.0) for _ in range(2))
+    started.start(sample(0))
+    started.start(sample(5))  # a reference is set once: later calls change nothing
+    for odo in (started, unstarted):
+        odo.update_sample(sample(22), 22 * dt)  # cycle 0, 44 ms late, on sample 22
+        for k in range(23, 500):
+            odo.update_sample(sample(k), dt)
+    _speed, omega = GEOM.body_rates(w_r, w_l)
+    step = GEOM.wheel_radius_m * math.tau / cpr / GEOM.half_axle_m  # one count's heading
+    heading = 0.3 + omega * 499 * dt
+    assert started.estimate.theta_rad == pytest.approx(heading, abs=step)
+    assert heading - unstarted.estimate.theta_rad > 0.5 * omega * 22 * dt  # 22 ticks of turning lost
 
 
 def test_driver_applies_saturates_and_zeroes_on_watchdog(codec: RobotCanCodec) -> None:

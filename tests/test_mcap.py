@@ -26,6 +26,7 @@ from hil.mcap_export import DEFAULT_NAME, _read_log, layout_path, main, write_mc
 from hil.metrics import TruthView
 from hil.rundir import RunDirectoryError, read_summary, read_truth_csv
 from protocols.can_codec import RobotCanCodec
+from runtime.clock import FleetSlot
 from runtime.scenario import load_scenario
 from runtime.tracelog import read_trace, trace_path
 
@@ -155,7 +156,8 @@ def test_raw_can_is_every_candump_line_and_decodes_as_the_log(lockstep: Export) 
         decoded = Counter({name: len(lockstep.messages[f"/can/{bus}/{name}"]) for name in counts})
         assert decoded == counts
         commands = [m for _, _, m in lockstep.messages[f"/can/{bus}/MotorVoltageCmd"]]
-        first = CODEC.decode(frames[5].arbitration_id, bytes(frames[5].data))  # tick 0: 2 feedback, 2 status, SYNC
+        first = next(CODEC.decode(f.arbitration_id, bytes(f.data)) for f in frames
+                     if f.arbitration_id == CODEC.ids.motor_voltage_cmd)  # the command of tick 0
         assert math.isclose(commands[0].voltage_right, first.right_v) and commands[0].enable == 1
         status = [m for _, _, m in lockstep.messages[f"/can/{bus}/DriverStatusRight"]]
         assert {m.state_label for m in status} <= {"idle", "running", "fault"}
@@ -176,10 +178,13 @@ def test_can_frames_sit_at_their_tick_on_the_simulated_axis(lockstep: Export) ->
         by_tick = defaultdict(list)
         for _, _, msg in raw:
             by_tick[msg.plant_tick].append(msg.message)
-        # the plant's feedback (and status) close with SYNC; the firmware's command for that tick follows it
-        assert by_tick[0] == ["WheelFeedbackRight", "WheelFeedbackLeft", "DriverStatusRight", "DriverStatusLeft",
-                              "Sync", "MotorVoltageCmd"]
-        assert by_tick[1] == ["WheelFeedbackRight", "WheelFeedbackLeft", "Sync", "MotorVoltageCmd"]
+        # the plant's feedback (and, on the robot's own ticks, status: runtime.clock.FleetSlot) close with
+        # SYNC; the firmware's command for that tick follows it
+        robot = int(bus.removeprefix("vcan"))
+        status_tick = FleetSlot.for_robot(10, robot, 5).slot  # 50 Hz status at 500 Hz, in robot k's slot
+        assert by_tick[status_tick] == ["WheelFeedbackRight", "WheelFeedbackLeft", "DriverStatusRight",
+                                        "DriverStatusLeft", "Sync", "MotorVoltageCmd"]
+        assert by_tick[status_tick + 1] == ["WheelFeedbackRight", "WheelFeedbackLeft", "Sync", "MotorVoltageCmd"]
 
 
 def test_errors_and_objectives_agree_with_the_summary(lockstep: Export) -> None:

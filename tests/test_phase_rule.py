@@ -16,7 +16,9 @@ from hypothesis import strategies as st
 from firmware_py.can_frames import FirmwareFrames
 from firmware_py.process import FirmwareProcess
 from protocols.can_codec import RobotCanCodec, Sync, Wheel, WheelFeedback
-from runtime.clock import ClockError, PhaseRule, monotonic_ns
+from runtime.clock import ClockError, FleetSlot, PhaseRule, monotonic_ns
+from runtime.driver_profiles import driver_profile
+from runtime.scenario import load_scenario
 from runtime.timing import LatencyStats
 
 T = 2_000_000  # 500 Hz
@@ -229,3 +231,64 @@ def test_a_shifted_loop_keeps_its_cycle_numbers_on_the_moved_grid() -> None:
             loop.shift(-200)  # this cycle's anchor moved: the next deadlines follow
     assert seen == [(0, 4_500), (1, 5_500), (2, 6_300), (3, 7_300)]
     assert loop.overruns == 0
+
+
+# -- the fleet's turns at its periodic events -----------------------------------
+
+
+@given(every=st.integers(1, 50), robots=st.integers(1, 40))
+def test_fleet_slots_spread_evenly_over_the_period(every: int, robots: int) -> None:
+    slots = [FleetSlot.for_robot(every, k, robots).slot for k in range(robots)]
+    assert slots == sorted(slots) and all(0 <= s < every for s in slots)
+    if robots <= every:  # as many robots as ticks or fewer: no two share a tick, and none waits long
+        assert len(set(slots)) == robots
+        gaps = [b - a for a, b in zip(slots, [*slots[1:], slots[0] + every], strict=True)]
+        assert max(gaps) - min(gaps) <= 1
+    else:  # more robots than ticks: every tick has its share
+        assert set(slots) == set(range(every))
+
+
+@given(every=st.integers(1, 20), slot_seed=st.integers(0, 10**6),
+       steps=st.lists(st.integers(1, 25), min_size=1, max_size=60))
+def test_a_cycle_acts_when_one_of_its_ticks_came_since_the_last_cycle(every: int, slot_seed: int,
+                                                                      steps: list[int]) -> None:
+    fleet_slot = FleetSlot(every, slot_seed % every)
+    cycles = [0]
+    for step in steps:  # a step above 1: cycles skipped
+        cycles.append(cycles[-1] + step)
+    acted = [fleet_slot.due(t, last) for last, t in zip([-1, *cycles[:-1]], cycles, strict=True)]
+    assert acted[0]  # the first cycle acts
+    for last, t, did in zip(cycles[:-1], cycles[1:], acted[1:], strict=True):
+        assert did == any(fleet_slot.at(u) for u in range(last + 1, t + 1))
+
+
+def test_fleet_slot_refuses_what_is_not_a_slot() -> None:
+    for every, slot in ((0, 0), (10, 10), (10, -1)):
+        with pytest.raises(ClockError):
+            FleetSlot(every, slot)
+    with pytest.raises(ClockError):
+        FleetSlot.for_robot(10, 5, 5)
+
+
+@pytest.mark.parametrize("profile", ["reference", "vesc"])
+def test_each_robots_drivers_send_their_status_in_its_own_slot(profile: str) -> None:
+    scenario = load_scenario().with_overrides(driver_profile=profile)
+    driver_profile_ = driver_profile(scenario)
+    codec = driver_profile_.codec()
+    status_ids = {codec.ids.driver_status_right, codec.ids.driver_status_left} if profile == "reference" else None
+
+    def status_ticks(robot: int) -> list[int]:
+        drivers = driver_profile_.plant_drivers(codec, robot, 5)
+        ticks = []
+        for tick in range(40):
+            frames = drivers.tick_frames(tick, tick * T, [0, 0], [0.0, 0.0], [0.0, 0.0])
+            ids = {arb for arb, _data in frames}
+            # reference: the status frames; vesc: STATUS_4, the rate-2 frame (rate 1 is every tick)
+            if (status_ids & ids) if status_ids is not None else len(frames) > 4:
+                ticks.append(tick)
+        return ticks
+
+    every = 10  # 50 Hz status (reference) and 50 Hz STATUS_4 (vesc) at 500 Hz
+    for robot in range(5):
+        slot = FleetSlot.for_robot(every, robot, 5).slot
+        assert status_ticks(robot) == [slot, slot + every, slot + 2 * every, slot + 3 * every], robot

@@ -9,11 +9,13 @@ hold both (the sandbox runs as root), and is skipped where it does not.
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import subprocess
 import sys
 import threading
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -21,8 +23,10 @@ from proc_helpers import assert_all_gone, processes_naming
 
 from firmware_py.process import CYCLE_SECTIONS
 from hil.launcher import RigSetupError, check_rt_policy, run_rig
+from hil.rundir import read_truth_csv
 from hil.timing_verdict import timing_verdict
 from plant.process import TICK_SECTIONS
+from runtime.clock import FleetSlot
 from runtime.realtime import FIFO_PRIORITIES, RtError, RtSettings, firmware_settings, probe, rt_plan, zenoh_threads
 from runtime.rigargs import RigArgs, parse_rig_args
 from runtime.scenario import load_scenario
@@ -239,6 +243,24 @@ def test_fifo_policy_runs_every_rig_process_as_planned(policy: str, tmp_path) ->
     assert stalls["threshold_us"] == 4000.0
     assert stalls["count"] == sum(gap > 4_000_000 and after >= 100_000_000 for gap, after in gaps)
     assert len(stamps) >= 5 * 100  # every robot's trace read
+    # each robot's dead reckoning is where the plant has it, however late its cycle 0 ran (it integrates
+    # from sample 0's counts, FirmwareCore.start): within a millimetre at its last tick
+    columns, truth = read_truth_csv(tmp_path / "truth.csv")
+    for k, trace in enumerate(traces):
+        tick = int(trace.ticks[-1])
+        x, y = float(trace.field("x_m")[-1]), float(trace.field("y_m")[-1])
+        assert math.hypot(x - truth[tick, columns.index(f"x{k}")], y - truth[tick, columns.index(f"y{k}")]) < 1e-3, k
+    # the fleet takes turns at the neighbour exchange (runtime.clock.FleetSlot): robot k publishes on its
+    # own ticks (after a skipped cycle, on the first cycle after them), once per exchange period
+    every = outcome.record.scenario.exchange_every
+    for k, trace in enumerate(traces):
+        slot = FleetSlot.for_robot(every, k, 5).slot
+        ticks = [tick for tick, _state in trace.published][1:]  # after the start state
+        assert len(ticks) > 10
+        periods = [(tick - slot) // every for tick in ticks]
+        assert periods == sorted(set(periods)), k  # one publication per period of its own
+        offsets = Counter((tick - slot) % every for tick in ticks)  # 0: on its own tick
+        assert offsets.most_common(1)[0][0] == 0, (k, offsets)
 
 
 @pytest.mark.slow
