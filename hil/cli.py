@@ -155,7 +155,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_host(args: argparse.Namespace) -> int:
     from hil.host import fleet_scenario, main_host
-    from hil.launcher import RigSetupError, check_rt_policy, use_kernel_can
+    from hil.launcher import RigSetupError, check_rt_focus, check_rt_policy, use_kernel_can
     from runtime.deployment import DeploymentError, load_deployment
 
     try:
@@ -164,6 +164,7 @@ def _cmd_host(args: argparse.Namespace) -> int:
         scenario = fleet_scenario(deployment)
         deployment.check_tls_files(spec.name)
         use_kernel_can(args.can, scenario.robot_count, spec.robots)
+        check_rt_focus(args.rt_focus, args.rt_policy, args.mode, spec.robots)  # one of this host's robots
         check_rt_policy(args.rt_policy)  # refused: one line, exit 2, nothing started
     except (DeploymentError, RigSetupError) as exc:
         raise UsageError(str(exc)) from None
@@ -171,7 +172,7 @@ def _cmd_host(args: argparse.Namespace) -> int:
         f"{scenario.name}-fleet-{spec.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     _prepare_out(out, args.force)
     return main_host(deployment, spec.name, out, progress=not args.quiet, can=args.can, no_plots=args.no_plots,
-                     mode=args.mode, rt_policy=args.rt_policy)
+                     mode=args.mode, rt_policy=args.rt_policy, rt_focus=args.rt_focus)
 
 
 def _seeded(scenario: Scenario, start: int, count: int, kinds: list[ControllerKind]) -> list[Scenario]:
@@ -318,6 +319,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="this host's scheduling, as formation-sil run's (fifo-rig: its CAN medium and plant "
                            "under SCHED_FIFO, each on a CPU of its own; fifo: its firmware too); exits 2 where not "
                            "permitted. Default none")
+    host.add_argument("--rt-focus", type=int, metavar="K",
+                      help="with --mode realtime --rt-policy fifo: robot K, one of this host's, is the firmware "
+                           "under test, above the host's other firmware and its Zenoh router (as formation-sil "
+                           "run's)")
     host.add_argument("--can", choices=["auto", "medium", "socketcan"], default="auto",
                       help="this host's CAN buses: kernel vcanK of its robots if present (auto), the medium, or "
                            "socketcan")

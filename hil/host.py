@@ -729,10 +729,12 @@ def _metres(value: float | None) -> str:
 
 def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "lockstep", progress: bool = True,
              can: str = "auto", hosts_timeout_s: float = HOSTS_TIMEOUT_S,
-             collect_timeout_s: float = COLLECT_TIMEOUT_S, rt_policy: str = "none") -> HostOutcome:
+             collect_timeout_s: float = COLLECT_TIMEOUT_S, rt_policy: str = "none",
+             rt_focus: int | None = None) -> HostOutcome:
     """Host ``name``'s part of a fleet run in ``mode`` (``lockstep`` or ``realtime``; see the module
     docstring). ``out``: this host's run directory; on the coordinator the fleet's, with this host's
-    own in ``out/hosts/NAME``. ``rt_policy``: this host's scheduling, as ``run_rig``'s.
+    own in ``out/hosts/NAME``. ``rt_policy``, ``rt_focus`` (one of this host's robots): this host's
+    scheduling, as ``run_rig``'s.
 
     Raises
     ------
@@ -793,7 +795,7 @@ def run_host(deployment: Deployment, name: str, out: Path, *, mode: str = "locks
                               command_timeout_s=host_command_timeout_s(deployment.lease_s),
                               fleet_start=None if mode == "lockstep" else
                               "announce" if spec.coordinator else "follow", rt_policy=rt_policy,
-                              on_progress=on_progress)
+                              rt_focus=rt_focus, on_progress=on_progress)
             finally:
                 stop.set()
                 watcher.join()
@@ -851,13 +853,14 @@ def _probe_clocks(session: zenoh.Session, deployment: Deployment, spec: HostSpec
 
 
 def main_host(deployment: Deployment, name: str, out: Path, *, progress: bool, can: str,
-              no_plots: bool, mode: str = "lockstep", rt_policy: str = "none") -> int:
+              no_plots: bool, mode: str = "lockstep", rt_policy: str = "none", rt_focus: int | None = None) -> int:
     """``formation-sil host``: run, then on the coordinator write the fleet's run directory; the exit
     status (0, 3 a failure naming the host or process; 128 + signal)."""
     from hil.rundir import report_text, write_run_directory
 
     try:
-        outcome = run_host(deployment, name, out, mode=mode, progress=progress, can=can, rt_policy=rt_policy)
+        outcome = run_host(deployment, name, out, mode=mode, progress=progress, can=can, rt_policy=rt_policy,
+                           rt_focus=rt_focus)
     except (FleetError, RigError) as exc:
         print(f"formation-sil host {name}: {exc}", file=sys.stderr)
         return 3

@@ -28,6 +28,7 @@ from plant.simulator import truth_columns
 from runtime.clock import monotonic_ns, monotonic_of_wall_ns, sleep_until_ns, wall_clock_ns
 from runtime.deployment import DeploymentError, HostSpec, parse_deployment
 from runtime.fleet_start import START_MARGIN_S, fleet_start
+from runtime.realtime import FIFO_PRIORITIES
 from runtime.rigargs import RigArgs, parse_rig_args
 from runtime.scenario import load_scenario
 from runtime.truth_csv import read_truth_csv, write_truth_csv
@@ -534,3 +535,46 @@ def test_a_killed_host_leaves_a_partial_fleet_directory_and_the_coordinator_show
     assert lines, log
     assert re.search(r"100\.0%  2\.0/2\.0 s simulated .*  a 2\.0, b 0\.[2-9] left$", lines[-1]), lines
     assert not two_hosts.pids_inside()
+
+
+@needs_netns
+@pytest.mark.skipif(_fifo_refused() is not None, reason=f"SCHED_FIFO not permitted here: {_fifo_refused()}")
+def test_each_host_raises_its_own_firmware_under_test(two_hosts: Namespaces, tmp_path: Path) -> None:
+    """``formation-sil host --rt-policy fifo --rt-focus K``: robot K, one of that host's, runs above the
+    host's other firmware, as ``formation-sil run --rt-focus`` has it on one machine."""
+    deployment = _deployment(tmp_path, two_hosts, ([0, 1, 2], [3, 4]), 1.5)
+    realtime = ("--mode", "realtime", "--rt-policy", "fifo")
+    b = _start(two_hosts, "b", deployment, tmp_path, *realtime, "--rt-focus", "3")
+    a = _start(two_hosts, "a", deployment, tmp_path, *realtime, "--rt-focus", "0")
+    codes = {name: agent.wait(timeout=300) for name, agent in (("a", a), ("b", b))}
+    assert codes == {"a": 0, "b": 0}, {h: (tmp_path / f"{h}.log").read_text(errors="replace") for h in "ab"}
+    assert not two_hosts.pids_inside()
+    for host, robots, focus in (("a", (0, 1, 2), 0), ("b", (3, 4), 3)):
+        scheduling = json.loads((tmp_path / "a" / "hosts" / host / "timing" / "scheduling.json").read_text())
+        assert scheduling["policy"] == "fifo" and scheduling["focus"] == focus
+        for k in robots:
+            seen = scheduling["observed"][f"robot{k}"]
+            expected = FIFO_PRIORITIES["focus"] if k == focus else FIFO_PRIORITIES["firmware"]
+            assert (seen["policy"], seen["priority"]) == ("SCHED_FIFO", expected), (host, k, seen)
+
+
+def test_a_hosts_firmware_under_test_must_be_one_of_its_robots_in_real_time_fifo(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    """``formation-sil host --rt-focus K``: refused with one line and exit 2 before anything starts
+    (no run directory) where K is another host's robot or the run is not real time under fifo."""
+    from hil.cli import main
+
+    deployment = tmp_path / "deployment.toml"
+    deployment.write_text('duration_s = 1.0\nport = 7447\n\n[[hosts]]\nname = "a"\naddress = "127.0.0.1"\n'
+                          'robots = [0, 1, 2]\ncoordinator = true\n\n[[hosts]]\nname = "b"\n'
+                          'address = "127.0.0.2"\nrobots = [3, 4]\n')
+    cases = [("realtime fifo 3", "not a robot of this run (robots 0, 1, 2)"),  # robot 3 is host b's
+             ("lockstep fifo 1", "needs --mode realtime and --rt-policy fifo"),
+             ("realtime fifo-rig 1", "needs --mode realtime and --rt-policy fifo")]
+    for case, reason in cases:
+        mode, policy, focus = case.split()
+        out = tmp_path / "out"
+        options = ["--mode", mode, "--rt-policy", policy, "--rt-focus", focus]
+        code = main(["host", "--deployment", str(deployment), "--name", "a", "--out", str(out), *options])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and reason in err and len(err.splitlines()) == 1, (options, err)
+        assert not out.exists()
