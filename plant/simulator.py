@@ -16,7 +16,11 @@ from plant.dynamics import CUR, PHI, VEL, WHEEL_STATE_SIZE, FleetDynamics
 from plant.model import RobotParams
 from plant.sensors import CurrentSensorModel, EncoderModel
 
-_DISTURBANCE_BLOCK = 1000  # ticks of disturbance evaluated at once
+# Ticks of disturbance evaluated at once. A block's cost is mostly numpy's per call (measured here:
+# 60 us for 10 ticks, 148 us for 50, 2.2 ms for 1000): at 1000 the real-time plant's tick every 2 s took
+# 2-4 ms and every robot's next cycle ran without a new sample (a third of one run's missed cycles); at
+# 50 the tick is 0.15 ms longer once in 50 and the average 0.7 us per tick more.
+_DISTURBANCE_BLOCK = 50
 
 
 class SensorSample(NamedTuple):
