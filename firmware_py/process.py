@@ -45,7 +45,14 @@ from firmware_py.neighbour_link import NeighbourLink, PresenceWatcher, announce_
 from firmware_py.neighbour_table import NeighbourTable
 from protocols.can_codec import Sync, wrap_int32
 from protocols.neighbour import NeighbourState
-from runtime.canbus import Frame, FrameReader, open_bus, quiet_socketcand_client_logs, send_frames
+from runtime.canbus import (
+    RAW_HOLD_OFF_S,
+    Frame,
+    FrameReader,
+    open_bus,
+    quiet_socketcand_client_logs,
+    send_frames,
+)
 from runtime.clock import (
     FleetSlot,
     PeriodicLoop,
@@ -54,6 +61,7 @@ from runtime.clock import (
     mavlink_signing_epoch_10us,
     monotonic_ns,
     monotonic_of_stamp,
+    sleep_until_ns,
     thread_cpu_ns,
     wall_clock_ns,
 )
@@ -103,6 +111,7 @@ class FirmwareProcess:
         self.frames = profile.firmware_frames(self.codec)
         quiet_socketcand_client_logs()
         self.bus = open_bus(args.bus_config(self.robot)) if bus is None else bus
+        self._bus_opened_ns = monotonic_ns()
         self.reader = FrameReader(self.bus)  # every frame waiting in one read (runtime.canbus)
         self._backlog: list[Frame] = []  # read with a SYNC, after it: the next call's
         self.session = open_client(args.router_port, credential=args.zenoh_credential()) if session is None else session
@@ -141,6 +150,14 @@ class FirmwareProcess:
         self.trace_cpu = LatencyStats()  # CPU time of recording each tick in the trace
         self.cycle_cpu = CpuSections(CYCLE_SECTIONS, thread_cpu_ns)  # real time: where a cycle's CPU goes
         self.cycles = 0  # real time: cycles the loop went through (computed or not)
+
+    def settle_bus(self) -> None:
+        """Before the start-up barrier: on the userspace medium, wait out the hold-off on a new client's
+        frames (``runtime.canbus.RAW_HOLD_OFF_S``). The last firmware to start announced itself ready
+        within it, and the medium held SYNC(0) and the first samples from it: measured here, 30-40 ms
+        late, one firmware per real-time run, its first 15-33 cycles skipped."""
+        if self.args.bus_config(self.robot).interface == "socketcand":
+            sleep_until_ns(self._bus_opened_ns + round(RAW_HOLD_OFF_S * 1e9))
 
     def _watch_drivers(self) -> None:
         """Hold while the drivers report an over-current, and tell the ground station."""
@@ -558,6 +575,7 @@ def main(argv: list[str] | None = None) -> int:
     apply_or_exit(args.rt, f"robot {args.robot}")  # before any bus, session or thread is opened
     fw = FirmwareProcess(args)
     try:
+        fw.settle_bus()
         # Ready once this session sees every robot's link (their subscriptions are in place).
         fw.ready_token = announce_ready(fw.session, fw.robot, fleet=range(fw.scenario.robot_count),
                                         timeout_s=args.ready_timeout_s)

@@ -84,6 +84,7 @@ from dataclasses import asdict, dataclass
 from typing import Any, cast
 
 from protocols.busload import BusLoadMeter
+from runtime.canbus import RAW_HOLD_OFF_S  # a new raw-mode client's frames wait this long (_Client._hold_frames)
 from runtime.lifeline import follow_lifeline
 from runtime.realtime import RtError, add_rt_arguments, apply_or_exit, rt_settings_from
 
@@ -257,7 +258,6 @@ def _not_connected(data: bytes) -> None:
     raise VcanMediumError("write before the connection was made")
 
 
-RAW_HOLD_OFF_S = 0.05  # a new raw-mode client's frames wait this long (see _Client._hold_frames)
 
 
 class _Client(asyncio.Protocol):

@@ -32,6 +32,7 @@ import can
 
 __all__ = [
     "INTERFACES",
+    "RAW_HOLD_OFF_S",
     "BusConfig",
     "BusConfigError",
     "Frame",
@@ -44,6 +45,11 @@ __all__ = [
 ]
 
 INTERFACES = ("socketcand", "socketcan", "virtual")
+RAW_HOLD_OFF_S = 0.05
+"""How long the userspace medium (``hil.vcan_medium``) holds a new raw-mode client's frames [s]:
+python-can's socketcand client fails if a frame arrives in the same read as the reply to
+``< rawmode >``. An endpoint that must not miss its first frames waits this long after opening
+its bus before it announces itself ready."""
 _IFNAME = re.compile(r"[A-Za-z0-9_.:-]{1,15}")  # Linux IFNAMSIZ is 16 with the NUL
 _ARPHRD_CAN = 280  # /sys/class/net/<if>/type of a SocketCAN interface
 

@@ -497,9 +497,9 @@ class FleetSlot:
     robot's exchange and drivers' status on the tenth ticks, its ground link on the fifth): the
     exchange tick and the three after it held 47-83 % of each robot's cycles that did not run
     (40 % if they fell evenly), and the worst robot's cycles ended 1.2-1.5 ms late at the 90th
-    percentile on them against 0.2-0.3 ms on the other ticks. Real robots do not line up either: on one radio
-    channel they take turns (time slots); each robot's drivers keep their own clock. So robot
-    ``k`` of ``n`` takes slot ``k * every // n``, the slots spread evenly over the period
+    percentile on them against 0.2-0.3 ms on the other ticks. Real robots do not line up either:
+    on one radio channel they take turns (time slots); each robot's drivers keep their own clock.
+    So robot ``k`` of ``n`` takes slot ``k * every // n``, the slots spread evenly over the period
     (:meth:`for_robot`). In three interleaved pairs of runs, plant ticks without a new command
     fell from 5.6-16.6 % to 0.4-1.6 %, wake-up lateness p99 from 1.6-2.2 ms to 0.4-0.7 ms.
 

@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+import types
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,9 +22,18 @@ import can
 import pytest
 from can_helpers import recv_n
 
+from firmware_py.process import FirmwareProcess
 from hil.vcan_medium import READY_PREFIX, NonLoopbackHostError, VcanMedium, check_loopback_host
 from protocols.busload import can_frame_bits
-from runtime.canbus import BusConfig, BusConfigError, open_bus, quiet_socketcand_client_logs, vcan_available
+from runtime.canbus import (
+    RAW_HOLD_OFF_S,
+    BusConfig,
+    BusConfigError,
+    open_bus,
+    quiet_socketcand_client_logs,
+    vcan_available,
+)
+from runtime.clock import monotonic_ns
 
 REPO = Path(__file__).resolve().parents[1]
 WAIT_S = 10.0
@@ -374,3 +384,27 @@ def test_send_frames_delivers_whole_and_in_order_in_one_write_on_the_socketcand_
     finally:
         for bus in virtual:
             bus.shutdown()
+
+
+def test_a_new_clients_frames_wait_out_the_hold_off_and_a_settled_firmware_misses_none() -> None:
+    """The medium holds a new raw-mode client's frames ``RAW_HOLD_OFF_S`` (so that python-can reads its
+    ``< ok >`` alone); a firmware waits that out after opening its bus (``FirmwareProcess.settle_bus``)
+    before it announces itself ready, so that SYNC(0) is not among the frames held."""
+    quiet_socketcand_client_logs()
+    with VcanMedium() as medium:
+        config = BusConfig("socketcand", "vcan5", host="127.0.0.1", port=medium.port)
+        with open_bus(config) as sender, open_bus(config) as fresh:
+            opened = time.monotonic()
+            sender.send(msg(0x80, bytes(8)))  # at once: held for the new client
+            assert recv_n(fresh, 1) and time.monotonic() - opened >= 0.5 * RAW_HOLD_OFF_S
+    # the firmware's wait: on the medium until its bus has been open RAW_HOLD_OFF_S, elsewhere none
+    for interface, waits in (("socketcand", True), ("virtual", False)):
+        args = types.SimpleNamespace(bus_config=lambda _k, i=interface: types.SimpleNamespace(interface=i))
+        start = monotonic_ns()
+        fw = types.SimpleNamespace(args=args, robot=0, _bus_opened_ns=start - 10_000_000)  # open 10 ms ago
+        FirmwareProcess.settle_bus(fw)  # type: ignore[arg-type]
+        waited_ns = monotonic_ns() - start
+        if waits:
+            assert waited_ns >= round(RAW_HOLD_OFF_S * 1e9) - 10_000_000
+        else:
+            assert waited_ns < round(RAW_HOLD_OFF_S * 1e9) - 10_000_000
