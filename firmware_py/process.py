@@ -154,8 +154,8 @@ class FirmwareProcess:
     def settle_bus(self) -> None:
         """Before the start-up barrier: on the userspace medium, wait out the hold-off on a new client's
         frames (``runtime.canbus.RAW_HOLD_OFF_S``). The last firmware to start announced itself ready
-        within it, and the medium held SYNC(0) and the first samples from it: measured here, 30-40 ms
-        late, one firmware per real-time run, its first 15-33 cycles skipped."""
+        within it, and the medium held SYNC(0) and the first samples from it: measured here, 30-42 ms
+        late, one firmware per real-time run, its first 18-32 cycles skipped."""
         if self.args.bus_config(self.robot).interface == "socketcand":
             sleep_until_ns(self._bus_opened_ns + round(RAW_HOLD_OFF_S * 1e9))
 
