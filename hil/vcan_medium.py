@@ -258,8 +258,6 @@ def _not_connected(data: bytes) -> None:
     raise VcanMediumError("write before the connection was made")
 
 
-
-
 class _Client(asyncio.Protocol):
     """One socketcand connection. Callbacks only: no awaits on the hot path."""
 
